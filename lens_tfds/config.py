@@ -1,0 +1,100 @@
+"""Dataset variants: one frozen dataclass per variant and the table of the 12 paper configs.
+
+Every number that defines an image lives here, in the units the simulator uses (arcsec, M_sun,
+seconds), so a variant is fully described by its config and nothing else.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+POPULATIONS = ("single", "nsub", "fsub", "anywhere")
+SPLITS = {"train": 0.8, "validation": 0.1, "test": 0.1}
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class VariantConfig:
+    """One dataset variant of the paper (simulation.md, "Dataset variants").
+
+    Attributes are physical settings: arcsec for angles, M_sun for masses, seconds for time.
+    """
+
+    name: str
+    population: str
+    p: float  # Gaussian sigma as a fraction of the mean arc signal
+    correlation_length: float = 0.0  # arcsec; 0 means white Gaussian noise
+    num_pixels: int = 79
+    fov: float = 5.0  # arcsec, side of the square field of view
+    z_lens: float = 0.2
+    z_source: float = 0.6
+    theta_E: float = 1.0  # arcsec, SIE Einstein radius
+    psf_fwhm: float = 0.07  # arcsec
+    exposure_time: float = 1000.0  # s
+    concentration: float = 15.0
+    m_min: float = 1e6  # M_sun
+    m_split: float = 1e9  # M_sun, boundary of the two m_high halves
+    m_range: tuple[float, float] = (1e8, 1e11)  # M_sun, range of m_high
+    mass_slope: float = -1.9  # dN/dm ~ m^slope
+    nsub_mean: float = 60.0
+    nsub_std: float = 15.0
+    fsub_target: float = 0.01
+    fsub_tolerance: float = 0.0005
+    ring_band: float = 0.25  # arcsec, |theta_E - r_high| <= ring_band
+    mask_half_width: float = 0.35  # arcsec, annulus theta_E +- this for threshold and arc pixels
+    arc_fraction: float = 0.1  # arc pixels exceed this fraction of the annulus maximum
+    num_examples: int = 100_000
+
+    def __post_init__(self):
+        problems = []
+        if self.population not in POPULATIONS:
+            problems.append(f"population {self.population!r} is not one of {POPULATIONS}")
+        if not 0 <= self.p < 10:
+            problems.append(f"p = {self.p} must be a non-negative fraction")
+        if self.correlation_length < 0:
+            problems.append(f"correlation_length = {self.correlation_length} must be >= 0")
+        if self.num_pixels <= 0:
+            problems.append(f"num_pixels = {self.num_pixels} must be positive")
+        if self.fov <= 0:
+            problems.append(f"fov = {self.fov} must be positive")
+        if not self.z_source > self.z_lens > 0:
+            problems.append(f"need 0 < z_lens < z_source, got {self.z_lens}, {self.z_source}")
+        low, high = self.m_range
+        if not self.m_min < low < self.m_split < high:
+            problems.append(
+                f"need m_min < m_range[0] < m_split < m_range[1] (m_high inside the mass function), "
+                f"got {self.m_min:g} < {low:g} < {self.m_split:g} < {high:g}")
+        if self.num_examples < 10 or self.num_examples % 20:
+            problems.append(f"num_examples = {self.num_examples} must be a positive multiple of 20")
+        if self.psf_fwhm <= 0 or self.exposure_time <= 0:
+            problems.append("psf_fwhm and exposure_time must be positive")
+        if problems:
+            raise ValueError(f"invalid config {self.name!r}: " + "; ".join(problems))
+
+    @property
+    def pixel_scale(self) -> float:
+        """Pixel side in arcsec."""
+        return self.fov / self.num_pixels
+
+    @property
+    def split_sizes(self) -> dict[str, int]:
+        """Number of examples in each split (80/10/10)."""
+        return {s: int(round(f * self.num_examples)) for s, f in SPLITS.items()}
+
+
+_TABLE = (
+    [(f"{pop}_p{p:02d}", pop, p / 100, 0.0) for pop in ("single", "nsub", "fsub") for p in (1, 10, 33)]
+    + [(f"single_p10_l{round(L * 100):03d}", "single", 0.10, L) for L in (0.05, 0.1)]
+    + [("anywhere_p01", "anywhere", 0.01, 0.0)]
+)
+
+CONFIGS: dict[str, VariantConfig] = {
+    name: VariantConfig(name=name, population=pop, p=p, correlation_length=L)
+    for name, pop, p, L in _TABLE
+}
+
+
+def get_config(name: str) -> VariantConfig:
+    """The config called `name`, or a ValueError listing the known names."""
+    try:
+        return CONFIGS[name]
+    except KeyError:
+        raise ValueError(f"unknown config {name!r}; known configs: {', '.join(CONFIGS)}") from None

@@ -1,0 +1,158 @@
+"""One example from (config, seed): draws, constraints, render, noise and the truth catalog.
+
+Every truth value is rounded to float32 *before* it is used, so the stored catalog re-renders
+the stored image exactly (`render_noiseless`).
+"""
+from __future__ import annotations
+
+import zlib
+
+import numpy as np
+
+from lens_tfds import cosmology, macro, noise, placement, population, render, sheet, source
+from lens_tfds.config import CONFIGS, VariantConfig, get_config
+
+LENS_KEYS = ("theta_E", "center_x", "center_y", "e1", "e2", "kappa_sheet", "theta_E_eff", "M_host")
+SUBHALO_KEYS = ("mass", "x", "y")
+SOURCE_KEYS = ("R_sersic", "n_sersic", "e1", "e2", "center_x", "center_y", "amp")
+NOISE_KEYS = ("p", "correlation_length", "sigma", "exposure_time")
+REJECTION_KEYS = ("macro_source", "einstein_radius")
+
+# seed = SPLIT_OFFSETS[split] + index; the offsets are multiples of 4 so that the seed alone
+# says the class (seed % 2) and, for substructure, the m_high half ((seed // 2) % 2).
+SPLIT_OFFSETS = {"train": 0, "validation": 1_000_000_000, "test": 2_000_000_000}
+MAX_MACRO_TRIES = 200
+MAX_POSITION_TRIES = 20
+
+
+def _f32(d: dict) -> dict:
+    return {k: np.asarray(v, dtype=np.float32).astype(np.float64) for k, v in d.items()}
+
+
+def _rngs(config: VariantConfig, seed: int):
+    """Truth and noise generators. Truths depend on (population, seed) only, so the variants of
+    one population hold the same lenses at each noise level [choice]; noise on (config, seed)."""
+    pop = zlib.crc32(config.population.encode())
+    name = zlib.crc32(config.name.encode())
+    return (np.random.default_rng(np.random.SeedSequence([seed, pop])),
+            np.random.default_rng(np.random.SeedSequence([seed, pop, name, 1])))
+
+
+def subhalo_lens_params(config: VariantConfig, mass, x, y) -> dict:
+    """Renderer inputs of a subhalo catalog (M_sun, arcsec): x, y, Rs, alpha_Rs (arcsec)."""
+    rs, alpha_rs = cosmology.nfw_angles(mass, config.concentration, config.z_lens, config.z_source)
+    return {"x": np.asarray(x, np.float64), "y": np.asarray(y, np.float64), "Rs": rs, "alpha_Rs": alpha_rs}
+
+
+def generate_from_seed(config: VariantConfig, seed: int) -> dict:
+    """The example of `config` with this seed: the feature dict the builder writes."""
+    seed = int(seed)
+    label, half = seed % 2, (seed // 2) % 2
+    rng, noise_rng = _rngs(config, seed)
+    m_host = population.host_mass(config)
+    m_high = population.draw_m_high(rng, config, half) if label else 0.0
+    rejected = {k: 0 for k in REJECTION_KEYS}
+    constrained = config.population != "anywhere"
+    subs, masses, pos = None, np.zeros(0), (0.0, 0.0)
+    for _ in range(MAX_MACRO_TRIES):
+        lens = _f32(macro.draw_macro(rng, config))
+        src = _f32(source.draw_source(rng, config))
+        twin = render.render(config, lens, None, src)
+        pos = placement.place_most_massive(rng, config, lens, twin) if constrained else (0.0, 0.0)
+        if pos is None:  # no allowed position: redraw macro and source, for both classes
+            rejected["macro_source"] += 1
+            continue
+        theta_twin = sheet.effective_einstein_radius(lens, None)
+        if not label:
+            lens["kappa_sheet"], lens["theta_E_eff"] = 0.0, theta_twin
+            break
+        masses = np.asarray(population.draw_masses(rng, config, m_high), np.float32).astype(np.float64)
+        for attempt in range(MAX_POSITION_TRIES):
+            if attempt:
+                pos = placement.place_most_massive(rng, config, lens, twin) if constrained else None
+            x, y = population.uniform_positions(rng, len(masses), config.fov)
+            if constrained:
+                x[0], y[0] = pos
+            x, y = x.astype(np.float32).astype(np.float64), y.astype(np.float32).astype(np.float64)
+            subs = subhalo_lens_params(config, masses, x, y)
+            lens["kappa_sheet"] = float(np.float32(-sheet.mean_subhalo_convergence(subs, config.fov)))
+            theta_sub = sheet.effective_einstein_radius(lens, subs)
+            if abs(theta_sub - theta_twin) <= config.pixel_scale:
+                lens["theta_E_eff"] = theta_sub
+                break
+            rejected["einstein_radius"] += 1
+        else:
+            rejected["macro_source"] += 1
+            continue
+        break
+    else:
+        raise RuntimeError(f"{config.name} seed {seed}: no valid macro model in {MAX_MACRO_TRIES} tries")
+
+    image = render.render(config, lens, subs, src) if label else twin
+    sigma = noise.gaussian_sigma(config, lens, image)
+    observed = noise.observe(noise_rng, config, image, sigma)
+    delta_chi2 = float(np.sum((image - twin) ** 2 / noise.variance(config, image, sigma))) if label else 0.0
+    lens["M_host"] = m_host
+    catalog = {"mass": masses, "x": subs["x"] if label else np.zeros(0), "y": subs["y"] if label else np.zeros(0)}
+    f32 = np.float32
+    return {
+        "image": observed.astype(f32)[..., None],
+        "label": label,
+        "m_high": f32(m_high),
+        "n_sub": np.int32(len(masses)),
+        "f_sub": f32(masses.sum() / m_host),
+        "x_high": f32(catalog["x"][0] if label else 0.0),
+        "y_high": f32(catalog["y"][0] if label else 0.0),
+        "lens": {k: f32(lens[k]) for k in LENS_KEYS},
+        "subhalos": {k: np.asarray(catalog[k], f32) for k in SUBHALO_KEYS},
+        "source": {k: np.asarray(src[k], f32) for k in SOURCE_KEYS},
+        "noise": {"p": f32(config.p), "correlation_length": f32(config.correlation_length),
+                  "sigma": f32(sigma), "exposure_time": f32(config.exposure_time)},
+        "rejections": {k: np.int32(v) for k, v in rejected.items()},
+        "seed": np.int64(seed),
+        "delta_chi2": f32(delta_chi2),
+    }
+
+
+def example_seed(split: str, index: int) -> int:
+    """The seed of example `index` of `split`."""
+    if split not in SPLIT_OFFSETS:
+        raise ValueError(f"unknown split {split!r}; splits are {', '.join(SPLIT_OFFSETS)}")
+    if not 0 <= int(index) < 1_000_000_000:
+        raise ValueError(f"index {index} out of range [0, 1e9)")
+    return SPLIT_OFFSETS[split] + int(index)
+
+
+def generate_example(config_name: str, split: str, index: int) -> dict:
+    """Example `index` of `split` of the named config, exactly as the builder writes it."""
+    return generate_from_seed(get_config(config_name), example_seed(split, index))
+
+
+def _truth(example: dict, config: VariantConfig):
+    lens = {k: float(np.asarray(example["lens"][k], np.float64)) for k in ("theta_E", "center_x", "center_y",
+                                                                          "e1", "e2", "kappa_sheet")}
+    cat = {k: np.asarray(example["subhalos"][k], np.float64) for k in SUBHALO_KEYS}
+    subs = subhalo_lens_params(config, cat["mass"], cat["x"], cat["y"]) if len(cat["mass"]) else None
+    src = {k: np.asarray(example["source"][k], np.float64) for k in SOURCE_KEYS}
+    return lens, subs, src
+
+
+def _geometry(config_name: str | None) -> VariantConfig:
+    # All paper variants share the frame, PSF and redshifts, so any of them renders any example.
+    return get_config(config_name) if config_name else next(iter(CONFIGS.values()))
+
+
+def render_noiseless(example: dict, config_name: str | None = None) -> np.ndarray:
+    """Noiseless image (n, n) float64, counts/s, of an example's stored truth, with the
+    renderer the datasets use."""
+    config = _geometry(config_name)
+    return render.render(config, *_truth(example, config))
+
+
+def render_reference(example: dict, config_name: str | None = None, supersampling_factor: int = 8,
+                     supersampling_convolution: bool = True) -> np.ndarray:
+    """The same image through the plain lenstronomy path (simulation.md, "Reference rendering");
+    by default at supersampling 8 with the PSF on the fine grid, the converged render."""
+    config = _geometry(config_name)
+    return render.reference_image(config, *_truth(example, config), supersampling_factor=supersampling_factor,
+                                  supersampling_convolution=supersampling_convolution)

@@ -1,0 +1,69 @@
+"""Where the most massive subhalo may sit: near the Einstein ring and on bright arcs.
+
+Two conditions (simulation.md): |theta_E - r_high| <= ring_band about the lens centre, and the
+macro-only twin at (x_high, y_high) (the pixel holding that point [choice]) at least as bright
+as the brightest twin pixel outside the annulus theta_E +- mask_half_width.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from lens_tfds.config import VariantConfig
+
+BATCH = 256
+MAX_BATCHES = 64
+
+
+def pixel_radii(config: VariantConfig, lens: dict) -> np.ndarray:
+    """(n, n) distance (arcsec) of each pixel centre from the lens centre."""
+    n, d = config.num_pixels, config.pixel_scale
+    c = -(n - 1) / 2 * d + d * np.arange(n)
+    return np.hypot(c[None, :] - lens["center_x"], c[:, None] - lens["center_y"])
+
+
+def annulus_mask(config: VariantConfig, lens: dict) -> np.ndarray:
+    """Pixels whose centre lies within theta_E +- mask_half_width of the lens centre."""
+    return np.abs(pixel_radii(config, lens) - lens["theta_E"]) <= config.mask_half_width
+
+
+def bright_pixels(config: VariantConfig, lens: dict, twin: np.ndarray) -> np.ndarray:
+    """Pixels at least as bright as the brightest twin pixel outside the annulus."""
+    outside = ~annulus_mask(config, lens)
+    threshold = twin[outside].max() if outside.any() else 0.0
+    return twin >= threshold
+
+
+def _band_pixels(config: VariantConfig, lens: dict) -> np.ndarray:
+    """Pixels whose square meets the ring band (closest point inside the outer circle and
+    farthest point outside the inner one)."""
+    n, d = config.num_pixels, config.pixel_scale
+    c = -(n - 1) / 2 * d + d * np.arange(n)
+    dx = np.abs(c[None, :] - lens["center_x"]) + np.zeros((n, 1))
+    dy = np.abs(c[:, None] - lens["center_y"]) + np.zeros((1, n))
+    near = np.hypot(np.maximum(dx - d / 2, 0), np.maximum(dy - d / 2, 0))
+    far = np.hypot(dx + d / 2, dy + d / 2)
+    return (near <= lens["theta_E"] + config.ring_band) & (far >= lens["theta_E"] - config.ring_band)
+
+
+def place_most_massive(rng: np.random.Generator, config: VariantConfig, lens: dict,
+                       twin: np.ndarray) -> tuple[float, float] | None:
+    """A position (arcsec) uniform over the allowed region, or None if there is none.
+
+    Candidates are uniform over the bright pixels that meet the band and are kept if they lie
+    in the band: that is uniform over (bright pixels) & (band) by rejection.
+    """
+    eligible = np.flatnonzero(bright_pixels(config, lens, twin) & _band_pixels(config, lens))
+    if not len(eligible):
+        return None
+    n, d = config.num_pixels, config.pixel_scale
+    x0 = -(n - 1) / 2 * d
+    for _ in range(MAX_BATCHES):
+        pick = eligible[rng.integers(0, len(eligible), BATCH)]
+        u = rng.uniform(-0.5, 0.5, size=(2, BATCH))
+        x = x0 + d * (pick % n + u[0])
+        y = x0 + d * (pick // n + u[1])
+        ok = np.abs(np.hypot(x - lens["center_x"], y - lens["center_y"]) - lens["theta_E"]) <= config.ring_band
+        if ok.any():
+            k = int(np.argmax(ok))
+            return float(x[k]), float(y[k])
+    return None

@@ -1,0 +1,69 @@
+"""The negative mass sheet and the effective Einstein radius.
+
+Both use Gauss's theorem for lensing, div(alpha) = 2 kappa, so areas of convergence become
+line integrals of the deflection, which the renderer already computes exactly:
+- the mean convergence in the square field of view is the flux of alpha through its edges;
+- the mean convergence inside a circle of radius R is <alpha_r>(R) / R.
+"""
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+from scipy import optimize
+
+from lens_tfds import render
+
+_EDGE_SEGMENTS = 64  # composite Gauss-Legendre along each edge of the field of view
+_EDGE_ORDER = 8
+_RING_POINTS = 720
+
+
+@functools.lru_cache(maxsize=None)
+def _edge_rule(half: float):
+    nodes, weights = np.polynomial.legendre.leggauss(_EDGE_ORDER)
+    edges = np.linspace(-half, half, _EDGE_SEGMENTS + 1)
+    mid, width = (edges[1:] + edges[:-1]) / 2, (edges[1:] - edges[:-1]) / 2
+    t = (mid[:, None] + width[:, None] * nodes[None, :]).ravel()
+    w = (width[:, None] * weights[None, :]).ravel()
+    return t, w
+
+
+def mean_subhalo_convergence(subhalos: dict, fov: float) -> float:
+    """Mean convergence of the subhalos over the square field of view of side `fov` (arcsec).
+
+    The integral of kappa over the square is half the outward flux of the subhalo deflection
+    through its four edges.
+    """
+    if not len(subhalos["x"]):
+        return 0.0
+    half = fov / 2
+    t, w = _edge_rule(half)
+    ones = np.full_like(t, half)
+    xs = np.concatenate([ones, -ones, t, t])
+    ys = np.concatenate([t, t, ones, -ones])
+    ax, ay = render.nfw_deflection(xs, ys, subhalos["x"], subhalos["y"], subhalos["Rs"], subhalos["alpha_Rs"])
+    k = len(t)
+    flux = (w @ ax[:k]) - (w @ ax[k:2 * k]) + (w @ ay[2 * k:3 * k]) - (w @ ay[3 * k:])
+    return float(flux / 2 / fov**2)
+
+
+def mean_enclosed_convergence(radius, lens: dict, subhalos: dict | None):
+    """Mean convergence of the full lens inside circles of the given radii (arcsec) about the
+    lens centre: the azimuthal mean of the radial deflection divided by the radius."""
+    radius = np.atleast_1d(np.asarray(radius, dtype=np.float64))
+    phi = (np.arange(_RING_POINTS) + 0.5) * 2 * np.pi / _RING_POINTS
+    cos, sin = np.cos(phi), np.sin(phi)
+    x = lens["center_x"] + radius[:, None] * cos
+    y = lens["center_y"] + radius[:, None] * sin
+    ax, ay = render.deflection(x, y, lens, subhalos)
+    return (ax * cos + ay * sin).mean(axis=1) / radius
+
+
+def effective_einstein_radius(lens: dict, subhalos: dict | None, bracket=(0.2, 2.5)) -> float:
+    """Radius (arcsec) about the lens centre where the mean enclosed convergence falls to 1."""
+    f = lambda r: mean_enclosed_convergence(r, lens, subhalos)[0] - 1.0  # noqa: E731
+    lo, hi = bracket
+    if f(lo) < 0 or f(hi) > 0:
+        return float("nan")
+    return float(optimize.brentq(f, lo, hi, xtol=1e-6))

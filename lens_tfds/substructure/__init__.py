@@ -1,0 +1,1 @@
+"""TFDS `substructure` dataset (see README.md in this folder)."""

@@ -1,0 +1,85 @@
+"""The `substructure` dataset: strong-lens images with and without dark-matter subhalos.
+
+A thin TFDS builder: it maps (config, split, index) to `lens_tfds.generate_example` and nothing
+more. All physics lives in `lens_tfds`; see the dataset card (README.md beside this file).
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import tensorflow_datasets as tfds
+
+from lens_tfds import config as config_lib
+from lens_tfds import example as example_lib
+
+_FLOATS = lambda names: tfds.features.FeaturesDict({n: np.float32 for n in names})  # noqa: E731
+_CATALOG = lambda names: tfds.features.FeaturesDict(  # noqa: E731
+    {n: tfds.features.Tensor(shape=(None,), dtype=np.float32) for n in names})
+
+
+@dataclasses.dataclass
+class SubstructureConfig(tfds.core.BuilderConfig):
+    """A builder config wrapping one `lens_tfds.config.VariantConfig`."""
+
+    variant: config_lib.VariantConfig | None = None
+
+
+def _make_example(index: int, config_name: str, split: str):
+    """Beam-mapped (so module level): one keyed example."""
+    return index, example_lib.generate_example(config_name, split, index)
+
+
+class Builder(tfds.core.GeneratorBasedBuilder):
+    """Simulated strong-lens images, macro-only (label 0) and with subhalos (label 1)."""
+
+    VERSION = tfds.core.Version("1.0.0")
+    RELEASE_NOTES = {"1.0.0": "First release: the 12 variants of Diaz Rivero & Dvorkin (2019)."}
+    BUILDER_CONFIGS = [
+        SubstructureConfig(name=v.name, variant=v, description=(
+            f"population={v.population}, p={v.p:g}, correlation length={v.correlation_length:g} arcsec"))
+        for v in config_lib.CONFIGS.values()
+    ]
+
+    def _info(self) -> tfds.core.DatasetInfo:
+        n = self.builder_config.variant.num_pixels
+        return self.dataset_info_from_configs(
+            features=tfds.features.FeaturesDict({
+                "image": tfds.features.Tensor(shape=(n, n, 1), dtype=np.float32),
+                "label": tfds.features.ClassLabel(names=["macro_only", "substructure"]),
+                "m_high": np.float32,
+                "n_sub": np.int32,
+                "f_sub": np.float32,
+                "x_high": np.float32,
+                "y_high": np.float32,
+                "lens": _FLOATS(example_lib.LENS_KEYS),
+                "subhalos": _CATALOG(example_lib.SUBHALO_KEYS),
+                "source": _CATALOG(example_lib.SOURCE_KEYS),
+                "noise": _FLOATS(example_lib.NOISE_KEYS),
+                "seed": np.int64,
+                "delta_chi2": np.float32,
+                "rejections": tfds.features.FeaturesDict({k: np.int32 for k in example_lib.REJECTION_KEYS}),
+            }),
+            supervised_keys=("image", "label"),
+            homepage="https://arxiv.org/abs/1910.00015",
+        )
+
+    def _download_and_prepare(self, dl_manager, download_config):
+        # TFDS caps generator splits itself but not Beam ones, and picks Beam only from what
+        # `_generate_examples` returns: remember both so the two paths give the same examples.
+        self._use_beam = bool(download_config.beam_options or download_config.beam_runner)
+        self._max_examples = download_config.max_examples_per_split
+        return super()._download_and_prepare(dl_manager, download_config)
+
+    def _split_generators(self, dl_manager):
+        sizes = self.builder_config.variant.split_sizes
+        return {split: self._generate_examples(split, n) for split, n in sizes.items()}
+
+    def _generate_examples(self, split: str, num_examples: int):
+        name = self.builder_config.name
+        if getattr(self, "_use_beam", False):
+            beam = tfds.core.lazy_imports.apache_beam
+            n = min(num_examples, self._max_examples or num_examples)
+            return (f"Indices {split}" >> beam.Create(range(n))
+                    | f"Simulate {split}" >> beam.Map(_make_example, config_name=name, split=split))
+        return (_make_example(i, name, split) for i in range(num_examples))
