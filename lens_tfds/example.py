@@ -128,6 +128,12 @@ def generate_example(config_name: str, split: str, index: int) -> dict:
     return generate_from_seed(get_config(config_name), example_seed(split, index))
 
 
+def keyed_example(index: int, config_name: str, split: str) -> tuple[int, dict]:
+    """(index, example): what the builder writes. It lives here, not in the builder module,
+    because Beam pickles it by module name and `tfds build` imports the builder under another."""
+    return index, generate_example(config_name, split, index)
+
+
 def _truth(example: dict, config: VariantConfig):
     lens = {k: float(np.asarray(example["lens"][k], np.float64)) for k in ("theta_E", "center_x", "center_y",
                                                                           "e1", "e2", "kappa_sheet")}

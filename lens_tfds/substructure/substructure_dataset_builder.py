@@ -25,11 +25,6 @@ class SubstructureConfig(tfds.core.BuilderConfig):
     variant: config_lib.VariantConfig | None = None
 
 
-def _make_example(index: int, config_name: str, split: str):
-    """Beam-mapped (so module level): one keyed example."""
-    return index, example_lib.generate_example(config_name, split, index)
-
-
 class Builder(tfds.core.GeneratorBasedBuilder):
     """Simulated strong-lens images, macro-only (label 0) and with subhalos (label 1)."""
 
@@ -81,5 +76,5 @@ class Builder(tfds.core.GeneratorBasedBuilder):
             beam = tfds.core.lazy_imports.apache_beam
             n = min(num_examples, self._max_examples or num_examples)
             return (f"Indices {split}" >> beam.Create(range(n))
-                    | f"Simulate {split}" >> beam.Map(_make_example, config_name=name, split=split))
-        return (_make_example(i, name, split) for i in range(num_examples))
+                    | f"Simulate {split}" >> beam.Map(example_lib.keyed_example, config_name=name, split=split))
+        return (example_lib.keyed_example(i, name, split) for i in range(num_examples))
