@@ -1,0 +1,34 @@
+"""Keras models that classify lens images: a small registry behind `build_model(name)`.
+
+Every model takes raw images (79, 79, 1) in counts/s and returns softmax probabilities over
+(macro_only, substructure); any input scaling lives inside the model. Importing this package
+registers the custom layers, so `keras.models.load_model("RUN/model.keras")` works after
+`import models`.
+"""
+from __future__ import annotations
+
+from models import paper_cnn
+
+_REGISTRY = {
+    "paper_cnn": paper_cnn.make_model,
+}
+
+
+def available_models() -> list[str]:
+    """Returns the registered model names, sorted."""
+    return sorted(_REGISTRY)
+
+
+def build_model(name: str, **kwargs):
+    """Returns a fresh, uncompiled `keras.Model` called `name`; kwargs go to its builder.
+
+    Raises ValueError for an unknown name (the message lists the known ones).
+    """
+    try:
+        make = _REGISTRY[name]
+    except KeyError:
+        raise ValueError(f"unknown model {name!r}; available: {', '.join(available_models())}") from None
+    return make(**kwargs)
+
+
+__all__ = ["available_models", "build_model"]

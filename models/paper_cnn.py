@@ -1,0 +1,70 @@
+"""The CNN of Diaz Rivero & Dvorkin (2019, arXiv:1910.00015), Table I.
+
+| layer            | output       |
+|------------------|--------------|
+| input            | 79 x 79 x 1  |
+| conv 7x7/2, 16   | 37 x 37 x 16 | + batch norm + ReLU
+| conv 4x4/3, 16   | 12 x 12 x 16 | + batch norm + ReLU
+| flatten          | 2304         |
+| 4 x dense 75     | 75           | ReLU
+| dense 2          | 2            | softmax
+
+No padding, no pooling, Glorot-normal ("normal Xavier") weights: 195,103 trainable parameters.
+"""
+from __future__ import annotations
+
+import keras
+from keras import layers, ops
+
+INPUT_SHAPE = (79, 79, 1)
+NUM_CLASSES = 2
+
+
+@keras.saving.register_keras_serializable(package="models")
+class Standardize(layers.Layer):
+    """Per-image standardisation: (x - mean(x)) / std(x) over each image's pixels.
+
+    Why inside the model and why per image: raw images are counts/s of order 1e-4..1e-2, far
+    from the unit scale that Glorot weights and Adam's default step assume, and their overall
+    brightness changes from lens to lens while the noise level is set relative to the arc
+    signal. Standardising each image makes the network see contrast, not absolute flux, with no
+    statistic taken from a training set, so a saved model takes raw images from any source.
+    (`tf.image.per_image_standardization` is not used: it floors the std at 1/sqrt(pixels),
+    about 0.013, larger than these images' std, so it would silently become a fixed scale.)
+    """
+
+    def __init__(self, epsilon: float = 1e-12, **kwargs):
+        super().__init__(**kwargs)
+        self.epsilon = epsilon
+
+    def call(self, x):
+        x = ops.cast(x, "float32")
+        mean = ops.mean(x, axis=(1, 2, 3), keepdims=True)
+        std = ops.std(x, axis=(1, 2, 3), keepdims=True)
+        return (x - mean) / ops.maximum(std, self.epsilon)
+
+    def compute_output_shape(self, input_shape):
+        return input_shape
+
+    def get_config(self):
+        return {**super().get_config(), "epsilon": self.epsilon}
+
+
+def make_model(input_shape=INPUT_SHAPE, num_classes: int = NUM_CLASSES, dense_units: int = 75,
+               num_dense: int = 4, name: str = "paper_cnn") -> keras.Model:
+    """Returns the paper's CNN (uncompiled) mapping raw images to class probabilities."""
+    init = keras.initializers.GlorotNormal
+    inputs = keras.Input(shape=input_shape, name="image")
+    x = Standardize(name="standardize")(inputs)
+    for i, (size, stride) in enumerate([(7, 2), (4, 3)], start=1):
+        x = layers.Conv2D(16, size, strides=stride, padding="valid", kernel_initializer=init(),
+                          name=f"conv{i}")(x)
+        x = layers.BatchNormalization(name=f"bn{i}")(x)
+        x = layers.ReLU(name=f"relu{i}")(x)
+    x = layers.Flatten(name="flatten")(x)
+    for i in range(1, num_dense + 1):
+        x = layers.Dense(dense_units, activation="relu", kernel_initializer=init(),
+                         name=f"dense{i}")(x)
+    outputs = layers.Dense(num_classes, activation="softmax", kernel_initializer=init(),
+                           name="probabilities")(x)
+    return keras.Model(inputs, outputs, name=name)
