@@ -1,0 +1,82 @@
+"""The model registry and the paper's CNN against Table I of arXiv:1910.00015."""
+import math
+
+import keras
+import numpy as np
+import pytest
+
+import models
+from models.paper_cnn import Standardize
+
+
+@pytest.fixture(scope="module")
+def cnn():
+    keras.utils.set_random_seed(0)
+    return models.build_model("paper_cnn")
+
+
+def test_registry_lists_and_rejects_names():
+    assert "paper_cnn" in models.available_models()
+    with pytest.raises(ValueError, match="unknown model 'resnet9000'.*paper_cnn"):
+        models.build_model("resnet9000")
+
+
+def test_paper_cnn_shapes_follow_the_table(cnn):
+    assert cnn.input_shape == (None, 79, 79, 1)
+    assert cnn.output_shape == (None, 2)
+    shapes = {layer.name: layer.output.shape[1:] for layer in cnn.layers}
+    assert shapes["conv1"] == (37, 37, 16)
+    assert shapes["conv2"] == (12, 12, 16)
+    assert shapes["flatten"] == (2304,)
+    dense = [l for l in cnn.layers if isinstance(l, keras.layers.Dense)]
+    assert [d.units for d in dense] == [75, 75, 75, 75, 2]
+    assert [d.activation.__name__ for d in dense] == ["relu"] * 4 + ["softmax"]
+
+
+def test_paper_cnn_layers_are_conv_bn_relu_without_padding_or_pooling(cnn):
+    convs = [l for l in cnn.layers if isinstance(l, keras.layers.Conv2D)]
+    assert [(c.filters, c.kernel_size, c.strides, c.padding) for c in convs] == [
+        (16, (7, 7), (2, 2), "valid"), (16, (4, 4), (3, 3), "valid")]
+    kinds = [type(l).__name__ for l in cnn.layers]
+    assert kinds[kinds.index("Conv2D"):kinds.index("Flatten")] == [
+        "Conv2D", "BatchNormalization", "ReLU"] * 2
+    assert not any("Pooling" in k for k in kinds)
+
+
+def test_paper_cnn_parameter_count(cnn):
+    trainable = sum(int(np.prod(w.shape)) for w in cnn.trainable_weights)
+    assert trainable == 195_103
+
+
+def test_paper_cnn_uses_glorot_normal(cnn):
+    layers = [l for l in cnn.layers if isinstance(l, (keras.layers.Conv2D, keras.layers.Dense))]
+    assert all(isinstance(l.kernel_initializer, keras.initializers.GlorotNormal) for l in layers)
+    # The drawn weights have the Glorot std sqrt(2 / (fan_in + fan_out)) and are centred.
+    kernel = np.asarray(cnn.get_layer("dense1").kernel)
+    expected = math.sqrt(2.0 / (2304 + 75))
+    assert abs(kernel.std() / expected - 1) < 0.03
+    assert abs(kernel.mean()) < 0.05 * expected
+
+
+def test_model_takes_raw_images_and_ignores_overall_scale(cnn):
+    rng = np.random.default_rng(0)
+    images = (rng.normal(size=(4, 79, 79, 1)) * 1e-3 + 2e-3).astype("float32")
+    p = np.asarray(cnn(images, training=False))
+    np.testing.assert_allclose(p.sum(axis=1), 1.0, rtol=1e-5)
+    # Per-image standardisation: a brighter copy of an image gets the same probabilities.
+    np.testing.assert_allclose(np.asarray(cnn(images * 37.0, training=False)), p, atol=1e-5)
+
+
+def test_standardize_gives_zero_mean_unit_std():
+    x = np.random.default_rng(1).normal(3e-3, 5e-4, size=(3, 79, 79, 1)).astype("float32")
+    y = np.asarray(Standardize()(x))
+    np.testing.assert_allclose(y.mean(axis=(1, 2, 3)), 0.0, atol=1e-5)
+    np.testing.assert_allclose(y.std(axis=(1, 2, 3)), 1.0, rtol=1e-4)
+
+
+def test_saved_model_loads_after_import_models(cnn, tmp_path):
+    path = tmp_path / "model.keras"
+    cnn.save(path)
+    loaded = keras.models.load_model(path)
+    x = np.random.default_rng(2).normal(1e-3, 1e-3, size=(2, 79, 79, 1)).astype("float32")
+    np.testing.assert_allclose(np.asarray(loaded(x)), np.asarray(cnn(x)), atol=1e-6)

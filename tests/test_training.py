@@ -1,0 +1,231 @@
+"""training/: the tf.data pipeline, class weights, lens-fit on 2 CPU replicas, resume, bad input."""
+import csv
+import json
+import math
+import os
+import subprocess
+import sys
+
+import keras
+import numpy as np
+import pytest
+import tensorflow_datasets as tfds
+
+from training import data, fit
+
+CONFIG = "single_p01"
+N_EXAMPLES = 16  # per split
+
+
+@pytest.fixture(scope="session")
+def data_dir(tmp_path_factory):
+    """A tiny built `substructure/single_p01`: 16 examples in each split."""
+    import lens_tfds  # noqa: F401  registers the builder
+
+    root = str(tmp_path_factory.mktemp("tfds"))
+    tfds.builder(f"substructure/{CONFIG}", data_dir=root).download_and_prepare(
+        download_config=tfds.download.DownloadConfig(max_examples_per_split=N_EXAMPLES))
+    return root
+
+
+def raw_split(data_dir, split):
+    """(images, labels) of a split straight from tfds, in file order."""
+    ds = tfds.load(f"substructure/{CONFIG}", data_dir=data_dir, split=split, as_supervised=True)
+    pairs = list(tfds.as_numpy(ds))
+    return np.stack([p[0] for p in pairs]), np.array([p[1] for p in pairs])
+
+
+def read_rows(path):
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def radial_profile(image, width=3, r_max=36):
+    """Mean pixel value in rings of `width` pixels about the centre pixel."""
+    r = np.hypot(*np.meshgrid(np.arange(79) - 39, np.arange(79) - 39))
+    return np.array([image[..., 0][(r >= a) & (r < a + width)].mean() for a in range(0, r_max, width)])
+
+
+# ------------------------------------------------------------------ rotation
+
+def test_quarter_turn_is_rot90_and_zero_turn_is_identity():
+    images = np.random.default_rng(0).normal(size=(3, 79, 79, 1)).astype("float32")
+    quarter = data.rotate(images, np.full(3, math.pi / 2, np.float32)).numpy()
+    np.testing.assert_array_equal(quarter, np.rot90(images, 1, axes=(1, 2)))
+    np.testing.assert_array_equal(data.rotate(images, np.zeros(3)).numpy(), images)
+
+
+def test_rotation_keeps_pixel_values_and_fills_corners_by_reflection():
+    images = np.random.default_rng(1).normal(5.0, 1.0, size=(1, 79, 79, 1)).astype("float32")
+    turned = data.rotate(images, np.array([math.pi / 4], np.float32)).numpy()
+    # Nearest-neighbour: every output pixel is an input pixel, so noise keeps its distribution.
+    assert np.isin(turned, images).all()
+    # Reflect fill: the corners hold image values (mean ~5), not a constant such as 0.
+    corner = turned[0, :10, :10, 0]
+    assert np.all(corner > 0) and np.std(corner) > 0.5
+    assert turned[0, 39, 39, 0] == images[0, 39, 39, 0]  # rotation is about the centre pixel
+
+
+# ------------------------------------------------------------------ pipeline
+
+def test_validation_pipeline_is_raw_and_deterministic(data_dir):
+    images, labels = raw_split(data_dir, "validation")
+    ds = data.get_dataset(CONFIG, data_dir, "validation", batch_size=5, training=False)
+    for _ in range(2):  # same order and values on every pass
+        batches = list(ds.as_numpy_iterator())
+        assert [len(b[1]) for b in batches] == [5, 5, 5, 1]
+        np.testing.assert_array_equal(np.concatenate([b[0] for b in batches]), images)
+        np.testing.assert_array_equal(np.concatenate([b[1] for b in batches]), labels)
+
+
+def test_training_pipeline_rotates_every_image_every_epoch(data_dir):
+    images, labels = raw_split(data_dir, "train")
+    centres = {float(c): i for i, c in enumerate(images[:, 39, 39, 0])}
+    assert len(centres) == len(images)  # centre pixels identify the examples
+    ds = data.get_dataset(CONFIG, data_dir, "train", batch_size=8, training=True, seed=3)
+
+    def epoch():
+        x = np.concatenate([b[0] for b in ds.as_numpy_iterator()])
+        y = np.concatenate([b[1] for b in ds.as_numpy_iterator()])
+        return x, y
+
+    first, _ = epoch()
+    second, _ = epoch()
+    assert first.shape == images.shape
+    for x in (first, second):
+        order = [centres[float(c)] for c in x[:, 39, 39, 0]]
+        assert sorted(order) == list(range(len(images)))  # each example once per epoch
+        for k, i in enumerate(order):
+            assert not np.array_equal(x[k], images[i])  # rotated, not the raw image
+            # A rotation keeps the radial brightness profile (the Einstein ring and the arcs).
+            assert np.corrcoef(radial_profile(x[k]), radial_profile(images[i]))[0, 1] > 0.95
+    assert not np.array_equal(first, second)  # new shuffles and angles each epoch
+    # The seed fixes everything: a fresh pipeline repeats the first epoch exactly.
+    again = data.get_dataset(CONFIG, data_dir, "train", batch_size=8, training=True, seed=3)
+    np.testing.assert_array_equal(np.concatenate([b[0] for b in again.as_numpy_iterator()]), first)
+
+
+def test_class_weights_are_n_over_n_c():
+    assert data.weights_from_counts([30, 10]) == {0: 40 / 30, 1: 4.0}
+    assert data.weights_from_counts([8, 8]) == {0: 2.0, 1: 2.0}
+    with pytest.raises(data.DataError):
+        data.weights_from_counts([5, 0])
+
+
+def test_class_weights_count_the_training_split(data_dir):
+    _, labels = raw_split(data_dir, "train")
+    counts = np.bincount(labels, minlength=2)
+    np.testing.assert_array_equal(data.label_counts(CONFIG, data_dir, "train"), counts)
+    assert data.class_weights(CONFIG, data_dir) == {c: len(labels) / counts[c] for c in (0, 1)}
+
+
+# ------------------------------------------------------------------ lens-fit
+
+def fit_argv(data_dir, out, *extra):
+    return ["--config", CONFIG, "--data_dir", data_dir, "--out", str(out), "--batch_size", "4",
+            "--num_log_images", "2", *extra]
+
+
+def test_fit_on_two_cpu_replicas_lowers_training_loss(data_dir, tmp_path):
+    out = tmp_path / "run"
+    argv = fit_argv(data_dir, out, "--epochs", "2", "--fine_tune_epochs", "1", "--cpu_replicas", "2")
+    proc = subprocess.run([sys.executable, "-m", "training.fit", *argv],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "replicas: 2" in proc.stdout
+    assert "global batch: 8" in proc.stdout
+    rows = read_rows(out / "metrics.csv")
+    assert [int(r["epoch"]) for r in rows] == [0, 1, 2]
+    losses = [float(r["loss"]) for r in rows]
+    assert losses[-1] < losses[0]
+    lrs = [float(r["learning_rate"]) for r in rows]
+    np.testing.assert_allclose(lrs, [1e-3, 1e-3, 1e-4], rtol=1e-5)
+    run = json.loads((out / "run.json").read_text())
+    assert run["status"] == "finished" and run["replicas"] == 2
+    assert not (out / "backup").exists()  # removed once training finished
+    for sub in ("train", "validation", "images"):
+        assert any(f.startswith("events.out.tfevents") for f in os.listdir(out / "logs" / sub))
+    import models  # noqa: F401  registers the custom layers
+    model = keras.models.load_model(out / "model.keras")
+    images, _ = raw_split(data_dir, "test")
+    p = np.asarray(model.predict(images, verbose=0))
+    assert p.shape == (N_EXAMPLES, 2)
+    np.testing.assert_allclose(p.sum(axis=1), 1.0, rtol=1e-5)
+
+
+class Interrupt(keras.callbacks.Callback):
+    """Dies at the start of epoch `at`, after the backup of the epoch before was written."""
+
+    def __init__(self, at):
+        super().__init__()
+        self.at = at
+
+    def on_epoch_begin(self, epoch, logs=None):
+        if epoch == self.at:
+            raise KeyboardInterrupt(f"interrupted at epoch {epoch}")
+
+
+def test_resume_after_interruption_logs_each_epoch_once(data_dir, tmp_path, capsys):
+    out = tmp_path / "run"
+    argv = fit_argv(data_dir, out, "--epochs", "2", "--fine_tune_epochs", "1")
+    with pytest.raises(KeyboardInterrupt):
+        fit.train(fit.make_parser().parse_args(argv), extra_callbacks=[Interrupt(2)])
+    assert [int(r["epoch"]) for r in read_rows(out / "metrics.csv")] == [0, 1]
+    assert json.loads((out / "backup" / "training_metadata.json").read_text())["epoch"] == 2
+    first = read_rows(out / "metrics.csv")
+    # A kill between metrics.csv and the backup at the end of an epoch leaves a row that the
+    # backup does not cover; the resumed run must replace it, not add a second one.
+    with open(out / "metrics.csv", "a") as f:
+        f.write("2,0.5,0.0001,9.9,0.5,9.9\n")
+
+    assert fit.main(argv) == 0
+    assert "resuming at epoch 2 of 3" in capsys.readouterr().out
+    rows = read_rows(out / "metrics.csv")
+    assert [int(r["epoch"]) for r in rows] == [0, 1, 2]
+    assert rows[:2] == first  # the finished epochs were not redone
+    assert float(rows[2]["learning_rate"]) == pytest.approx(1e-4)
+    assert float(rows[2]["loss"]) != 9.9
+    assert json.loads((out / "run.json").read_text())["status"] == "finished"
+
+
+# ------------------------------------------------------------------ bad input
+
+def run_main_expecting_error(argv, capsys):
+    with pytest.raises(SystemExit) as exc:
+        fit.main(argv)
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    return err
+
+
+@pytest.mark.parametrize("flag, value", [("--epochs", "0"), ("--batch_size", "-3"),
+                                         ("--cpu_replicas", "0")])
+def test_non_positive_counts_are_refused(data_dir, tmp_path, capsys, flag, value):
+    argv = fit_argv(data_dir, tmp_path / "run") + [flag, value]
+    assert "must be positive" in run_main_expecting_error(argv, capsys)
+
+
+def test_missing_data_unbuilt_config_and_unknown_model_are_refused(data_dir, tmp_path, capsys):
+    err = run_main_expecting_error(fit_argv(str(tmp_path / "nowhere"), tmp_path / "a"), capsys)
+    assert err.strip() == f"lens-fit: error: data_dir '{tmp_path / 'nowhere'}' does not exist"
+    argv = ["--config", "nsub_p01", "--data_dir", data_dir, "--out", str(tmp_path / "b")]
+    err = run_main_expecting_error(argv, capsys)
+    assert "'nsub_p01' is not built" in err and "tfds build" in err and err.count("\n") == 1
+    err = run_main_expecting_error(fit_argv(data_dir, tmp_path / "c", "--model", "vgg"), capsys)
+    assert "unknown model 'vgg'" in err and "paper_cnn" in err
+    assert not (tmp_path / "c").exists()
+
+
+def test_a_folder_with_another_run_is_refused(data_dir, tmp_path, capsys):
+    out = tmp_path / "run"
+    out.mkdir()
+    args = fit.make_parser().parse_args(fit_argv(data_dir, out, "--seed", "1"))
+    (out / "run.json").write_text(json.dumps({"status": "running", "args": vars(args)}))
+    (out / "backup").mkdir()
+    err = run_main_expecting_error(fit_argv(data_dir, out, "--seed", "2"), capsys)
+    assert "holds a different run" in err and "seed=1" in err
+    foreign = tmp_path / "foreign"
+    (foreign / "backup").mkdir(parents=True)
+    err = run_main_expecting_error(fit_argv(data_dir, foreign), capsys)
+    assert "no run.json" in err
