@@ -1,0 +1,190 @@
+"""lens-evaluate: per-bin accuracy and intervals by hand, and the metrics.json of a real run."""
+import json
+import math
+
+import numpy as np
+import pytest
+
+from training import evaluate, runs
+
+CONFIG = "single_p01"
+
+
+# ---------------------------------------------------------------- pure numbers
+
+def test_wilson_interval_known_values():
+    # Hand-computed with z = 1.96: centre (k/n + z^2/2n) / (1 + z^2/n), half-width likewise.
+    assert evaluate.wilson_interval(5, 10) == pytest.approx((0.236593, 0.763407), abs=1e-5)
+    assert evaluate.wilson_interval(0, 10) == pytest.approx((0.0, 0.277539), abs=1e-5)
+    assert evaluate.wilson_interval(10, 10) == pytest.approx((0.722461, 1.0), abs=1e-5)
+    assert evaluate.wilson_interval(81, 100) == pytest.approx((0.722212, 0.874852), abs=1e-5)
+    assert all(math.isnan(x) for x in evaluate.wilson_interval(0, 0))
+
+
+def test_binned_accuracy_on_hand_made_predictions():
+    edges = evaluate.MASS_EDGES
+    # m_high, p_substructure; all are substructure images (label 1).
+    rows = [
+        (2e8, 0.2), (3e8, 0.6), (4.9e8, 0.4), (1e8, 0.1),  # bin 0: 1 of 4 right
+        (5e8, 0.9),                                         # bin 1 (left edge belongs to it)
+        (2e9, 0.7), (3e9, 0.8), (4e9, 0.3),                 # bin 2: 2 of 3
+        (1e11, 0.99),                                       # last bin includes its right edge
+        (5e7, 0.9), (2e11, 0.9),                            # outside every bin: ignored
+        (7e10, 0.5),                                        # p == 0.5 is not substructure
+    ]
+    m, p = np.array(rows).T
+    bins = evaluate.binned_accuracy(p, np.ones(len(p), int), m, edges, 0.5, ("m_low", "m_high"))
+    assert [(b["m_low"], b["m_high"]) for b in bins] == list(zip(edges[:-1], edges[1:]))
+    assert [b["n"] for b in bins] == [4, 1, 3, 0, 0, 2]
+    assert [b["k"] for b in bins] == [1, 1, 2, 0, 0, 1]
+    assert bins[0]["accuracy"] == 0.25
+    assert bins[2]["accuracy"] == pytest.approx(2 / 3)
+    assert bins[3]["accuracy"] is None and bins[3]["ci"] is None
+    assert bins[0]["ci"] == pytest.approx(list(evaluate.wilson_interval(1, 4)))
+    # A lower threshold turns the p = 0.4 and 0.3 images into hits, and 0.5 too.
+    low = evaluate.binned_accuracy(p, np.ones(len(p), int), m, edges, 0.25)
+    assert [b["k"] for b in low] == [2, 1, 3, 0, 0, 2]
+
+
+def test_roc_auc_rank_statistic():
+    assert evaluate.roc_auc([0.1, 0.4, 0.35, 0.8], [0, 0, 1, 1]) == pytest.approx(0.75)
+    assert evaluate.roc_auc([0.5, 0.5, 0.5], [0, 1, 1]) == pytest.approx(0.5)  # ties count half
+    assert evaluate.roc_auc([0.9, 0.1], [0, 1]) == 0.0
+    assert math.isnan(evaluate.roc_auc([0.2, 0.3], [1, 1]))
+
+
+def test_summarize_keeps_macro_only_apart_and_bins_delta_chi2():
+    labels = np.array([0, 0, 0, 0, 1, 1, 1, 1, 1])
+    p = np.array([0.1, 0.2, 0.7, 0.3, 0.2, 0.9, 0.8, 0.6, 0.95])
+    m_high = np.array([0, 0, 0, 0, 2e8, 6e8, 2e9, 2e10, 8e10])
+    chi2 = np.array([0, 0, 0, 0, 0.5, 3.0, 10.0, 50.0, 1e4])
+    s = evaluate.summarize(p, labels, m_high, chi2)
+    assert s["threshold"] == 0.5 and s["n"] == 9
+    assert s["macro_only"]["n"] == 4 and s["macro_only"]["accuracy"] == 0.75
+    assert s["macro_only"]["ci"] == pytest.approx(list(evaluate.wilson_interval(3, 4)))
+    assert [b["n"] for b in s["substructure_bins"]] == [1, 1, 1, 0, 1, 1]
+    assert [b["accuracy"] for b in s["substructure_bins"]] == [0.0, 1.0, 1.0, None, 1.0, 1.0]
+    assert s["substructure_outside_bins"] == 0
+    # Macro-only images (delta_chi2 = 0) must not land in the [0, 1) bin.
+    assert [b["n"] for b in s["delta_chi2_bins"]] == [1, 1, 0, 1, 1, 0, 1]
+    assert s["delta_chi2_bins"][-1]["high"] == math.inf
+    assert s["accuracy"] == pytest.approx(7 / 9)
+    # 5 positives x 4 negatives; the positive 0.2 ties one negative and beats one.
+    assert s["roc_auc"] == pytest.approx((4 + 4 + 4 + 3 + 1.5) / 20)
+
+
+# ---------------------------------------------------------------- a real run
+
+@pytest.fixture(scope="module")
+def data_dir(tmp_path_factory):
+    import tensorflow_datasets as tfds
+    import lens_tfds  # noqa: F401
+    path = tmp_path_factory.mktemp("tfds")
+    builder = tfds.builder(f"substructure/{CONFIG}", data_dir=str(path))
+    builder.download_and_prepare(
+        download_config=tfds.download.DownloadConfig(max_examples_per_split=6))
+    return str(path)
+
+
+def _save_run(folder, kernel_scale, seed=0):
+    """A RUN folder with a Flatten-Dense-softmax network; large `kernel_scale` = over-confident."""
+    import keras
+    inp = keras.Input((79, 79, 1))
+    dense = keras.layers.Dense(2, activation="softmax")
+    model = keras.Model(inp, dense(keras.layers.Flatten()(inp)))
+    rng = np.random.default_rng(seed)
+    dense.set_weights([rng.normal(0, kernel_scale, (79 * 79, 2)).astype("float32"),
+                       np.zeros(2, "float32")])
+    folder.mkdir(parents=True, exist_ok=True)
+    model.save(folder / "model.keras")
+    (folder / "run.json").write_text(json.dumps({"config": CONFIG}))
+    return model
+
+
+def _load(data_dir, split):
+    import tensorflow_datasets as tfds
+    exs = list(tfds.as_numpy(tfds.load(f"substructure/{CONFIG}", data_dir=data_dir, split=split)))
+    return {k: np.stack([e[k] for e in exs]) for k in ("image", "label", "m_high", "delta_chi2")}
+
+
+def test_lens_evaluate_writes_metrics_schema_plots_and_calibration(data_dir, tmp_path):
+    run = tmp_path / "run"
+    model = _save_run(run, kernel_scale=50.0)  # logits of order 100: deliberately over-confident
+    out = tmp_path / "eval"
+    assert evaluate.main(["--model_dir", str(run), "--data_dir", data_dir, "--out", str(out)]) == 0
+
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["config"] == CONFIG and metrics["split"] == "test"
+    assert metrics["threshold"] == 0.5
+    for key in ("accuracy", "n", "ci"):
+        assert key in metrics["macro_only"]
+    assert [(b["m_low"], b["m_high"]) for b in metrics["substructure_bins"]] == \
+        list(zip(evaluate.MASS_EDGES[:-1], evaluate.MASS_EDGES[1:]))
+    for b in metrics["substructure_bins"] + metrics["delta_chi2_bins"]:
+        assert set(b) >= {"accuracy", "n", "ci"}
+        assert (b["ci"] is None) == (b["n"] == 0)
+        if b["n"]:
+            assert b["ci"][0] <= b["accuracy"] <= b["ci"][1]
+    assert [b["low"] for b in metrics["delta_chi2_bins"]] == list(evaluate.DELTA_CHI2_EDGES[:-1])
+    assert metrics["delta_chi2_bins"][-1]["high"] == "inf"
+    cal = metrics["calibration"]
+    for key in ("temperature", "ece_raw", "ece_calibrated", "nll_raw", "nll_calibrated",
+                "reliability_raw", "reliability_calibrated", "fitted_on"):
+        assert key in cal
+    assert cal["fitted_on"]["split"] == "validation"
+    for name in metrics["plots"]:
+        assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+    # The numbers are those of the network on the test split, recomputed here independently.
+    test = _load(data_dir, "test")
+    p = model.predict(test["image"], verbose=0)[:, 1]
+    expected = evaluate.summarize(p, test["label"], test["m_high"], test["delta_chi2"])
+    assert metrics["n"] == len(test["label"]) == 6
+    assert metrics["accuracy"] == pytest.approx(expected["accuracy"])
+    assert metrics["macro_only"]["n"] == int((test["label"] == 0).sum())
+    assert [b["k"] for b in metrics["substructure_bins"]] == \
+        [b["k"] for b in expected["substructure_bins"]]
+    assert sum(b["n"] for b in metrics["delta_chi2_bins"]) == int(test["label"].sum())
+
+    # Temperature fitted on validation, stored with the model, and lowering the validation NLL.
+    stored = json.loads((run / "calibration.json").read_text())
+    assert stored["temperature"] == pytest.approx(cal["temperature"])
+    assert stored["fitted_on"] == {"config": CONFIG, "split": "validation", "n": 6}
+    assert stored["temperature"] > 1.0
+    assert stored["nll_after"] < stored["nll_before"]
+
+    # A second evaluation reuses the stored temperature instead of refitting it.
+    (run / "calibration.json").write_text(json.dumps({"temperature": 7.0, "fitted_on": "by hand"}))
+    out2 = tmp_path / "eval2"
+    assert evaluate.main(["--model_dir", str(run), "--data_dir", data_dir, "--out", str(out2),
+                          "--config", CONFIG]) == 0
+    assert json.loads((out2 / "metrics.json").read_text())["calibration"]["temperature"] == 7.0
+
+    # --compare overlays both on one figure.
+    fig = tmp_path / "cmp" / "fig.png"
+    assert evaluate.main(["--compare", str(out / "metrics.json"), str(out2 / "metrics.json"),
+                          "--labels", "first", "second", "--out", str(fig)]) == 0
+    assert fig.read_bytes()[:4] == b"\x89PNG"
+
+
+def test_lens_evaluate_errors_are_one_clear_line(data_dir, tmp_path, capsys, monkeypatch):
+    assert evaluate.main(["--model_dir", str(tmp_path / "nowhere"), "--data_dir", data_dir]) == 2
+    assert "no such folder" in capsys.readouterr().err
+
+    run = tmp_path / "run"
+    _save_run(run, kernel_scale=1e-3)
+    assert evaluate.main(["--model_dir", str(run), "--data_dir", data_dir, "--config", "nsub_p33",
+                          "--out", str(tmp_path / "e")]) == 2
+    err = capsys.readouterr().err
+    assert "substructure/nsub_p33 is not built" in err and "tfds build" in err
+    assert "Traceback" not in err
+
+    bad = tmp_path / "bad.json"
+    bad.write_text("{}")
+    assert evaluate.main(["--compare", str(bad), "--out", str(tmp_path / "f.png")]) == 2
+    assert "not a lens-evaluate metrics.json" in capsys.readouterr().err
+
+    # Without --model_dir and nothing shipped: say so, and do not evaluate anything.
+    monkeypatch.setattr(runs, "shipped_dir", lambda config=runs.DEFAULT_SHIPPED: tmp_path / "none")
+    assert evaluate.main(["--data_dir", data_dir]) == 2
+    assert "no network is shipped" in capsys.readouterr().err

@@ -1,0 +1,427 @@
+"""lens-evaluate: the paper's sensitivity curves (Fig. 4) and a calibration report for one network.
+
+    lens-evaluate [--model_dir RUN] [--config C] --data_dir D [--split test] [--out eval/C]
+    lens-evaluate --compare eval/a/metrics.json eval/b/metrics.json [--labels a b] --out fig.png
+
+The first form classifies a split of the `substructure/<config>` dataset and writes into --out
+`metrics.json`, `accuracy.png` (accuracy per m_high bin and per delta_chi2 bin, macro-only beside)
+and `reliability.png`. If `RUN/calibration.json` is missing it first fits a temperature on the
+validation split of the run's own config and writes that file. The second form draws several
+metrics.json files on one figure, as the paper's panels compare noise levels.
+
+The numbers come from pure numpy functions (`wilson_interval`, `binned_accuracy`, `roc_auc`,
+`summarize`) that know nothing of files or networks.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+from scipy import stats
+
+from training import calibration, runs
+
+MASS_EDGES = (1e8, 5e8, 1e9, 5e9, 1e10, 5e10, 1e11)  # M_sun, the paper's Fig. 4 bins
+DELTA_CHI2_EDGES = (0.0, 1.0, 4.0, 9.0, 25.0, 100.0, 400.0, math.inf)
+THRESHOLD = 0.5  # on p_substructure, as the paper (argmax of the softmax)
+Z_95 = 1.959963984540054  # two-sided 95% normal quantile
+METRICS_FILE = "metrics.json"
+ACCURACY_PLOT = "accuracy.png"
+RELIABILITY_PLOT = "reliability.png"
+_FEATURES = ("image", "label", "m_high", "delta_chi2")
+
+
+class EvaluateError(Exception):
+    """Bad input to lens-evaluate; the message says what and where."""
+
+
+# ---------------------------------------------------------------- pure numbers
+
+def wilson_interval(k, n, z: float = Z_95) -> tuple[float, float]:
+    """Wilson score interval (low, high) for k successes in n trials; (nan, nan) when n == 0.
+
+    Unlike the normal approximation it stays inside [0, 1] and is sensible at k = 0 or k = n,
+    which is where the paper's low- and high-mass bins sit.
+    """
+    if n == 0:
+        return (math.nan, math.nan)
+    phat = k / n
+    denom = 1.0 + z * z / n
+    centre = (phat + z * z / (2 * n)) / denom
+    half = z * math.sqrt(phat * (1 - phat) / n + z * z / (4 * n * n)) / denom
+    # At k = 0 (k = n) the bound is exactly 0 (1); say so instead of trusting round-off.
+    low = 0.0 if k == 0 else max(0.0, centre - half)
+    high = 1.0 if k == n else min(1.0, centre + half)
+    return (low, high)
+
+
+def predicted_labels(p_substructure, threshold: float = THRESHOLD) -> np.ndarray:
+    """1 where p_substructure > threshold, else 0 (at 0.5 this is the softmax argmax)."""
+    return (np.asarray(p_substructure) > threshold).astype(np.int64)
+
+
+def binned_accuracy(p, labels, values, edges, threshold: float = THRESHOLD,
+                    edge_keys: tuple[str, str] = ("low", "high")) -> list[dict]:
+    """Accuracy of thresholded `p` against `labels`, in bins of `values` with bin `edges`.
+
+    Bins are [low, high) except the last, [low, high]; examples outside all bins are ignored.
+    Returns one dict per bin: the two edges (named by `edge_keys`), `n` (examples in the bin),
+    `k` (correct ones), `accuracy` (k / n, None if n == 0) and `ci` ([low, high] 95% Wilson
+    interval, None if n == 0).
+    """
+    values = np.asarray(values, dtype=np.float64)
+    correct = predicted_labels(p, threshold) == np.asarray(labels, dtype=np.int64)
+    edges = [float(e) for e in edges]
+    bins = []
+    for i, (low, high) in enumerate(zip(edges[:-1], edges[1:])):
+        last = i == len(edges) - 2
+        inside = (values >= low) & ((values <= high) if last else (values < high))
+        n, k = int(inside.sum()), int(correct[inside].sum())
+        bins.append({edge_keys[0]: low, edge_keys[1]: high, "n": n, "k": k,
+                     "accuracy": k / n if n else None,
+                     "ci": list(wilson_interval(k, n)) if n else None})
+    return bins
+
+
+def roc_auc(p, labels) -> float:
+    """Area under the ROC curve of score `p` for binary `labels` (Mann-Whitney rank statistic).
+
+    Ties count one half. Returns NaN unless both classes are present.
+    """
+    p = np.asarray(p, dtype=np.float64)
+    y = np.asarray(labels, dtype=np.int64)
+    n_pos, n_neg = int((y == 1).sum()), int((y == 0).sum())
+    if n_pos == 0 or n_neg == 0:
+        return math.nan
+    ranks = stats.rankdata(p)  # mid-ranks for ties
+    return float((ranks[y == 1].sum() - n_pos * (n_pos + 1) / 2) / (n_pos * n_neg))
+
+
+def summarize(p, labels, m_high, delta_chi2, threshold: float = THRESHOLD) -> dict:
+    """The sensitivity numbers of one evaluation, from p_substructure and truth per example.
+
+    Returns {"threshold", "n", "accuracy", "roc_auc", "macro_only": {accuracy, n, k, ci},
+    "substructure_bins": [{m_low, m_high, accuracy, n, k, ci}], "substructure_outside_bins",
+    "delta_chi2_bins": [{low, high, accuracy, n, k, ci}]}. Bins hold substructure images only;
+    macro-only images have m_high = delta_chi2 = 0 and are reported apart.
+    """
+    p = np.asarray(p, dtype=np.float64)
+    labels = np.asarray(labels, dtype=np.int64)
+    m_high = np.asarray(m_high, dtype=np.float64)
+    delta_chi2 = np.asarray(delta_chi2, dtype=np.float64)
+    correct = predicted_labels(p, threshold) == labels
+    sub, macro = labels == 1, labels == 0
+    mass_bins = binned_accuracy(p[sub], labels[sub], m_high[sub], MASS_EDGES, threshold,
+                                ("m_low", "m_high"))
+    k_macro, n_macro = int(correct[macro].sum()), int(macro.sum())
+    return {
+        "threshold": float(threshold),
+        "n": int(len(labels)),
+        "accuracy": float(correct.mean()) if len(labels) else None,
+        "roc_auc": roc_auc(p, labels),
+        "macro_only": {"n": n_macro, "k": k_macro,
+                       "accuracy": k_macro / n_macro if n_macro else None,
+                       "ci": list(wilson_interval(k_macro, n_macro)) if n_macro else None},
+        "substructure_bins": mass_bins,
+        "substructure_outside_bins": int(sub.sum()) - sum(b["n"] for b in mass_bins),
+        "delta_chi2_bins": binned_accuracy(p[sub], labels[sub], delta_chi2[sub],
+                                           DELTA_CHI2_EDGES, threshold),
+    }
+
+
+def _jsonable(value):
+    """`value` with NaN / inf floats replaced by None (strict JSON), recursively."""
+    if isinstance(value, dict):
+        return {k: _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        # The last delta_chi2 edge is +inf: keep it readable as a string.
+        return "inf" if value == math.inf else None
+    return value
+
+
+# ---------------------------------------------------------------- data and network
+
+def predict_split(model, config: str, data_dir, split: str, batch_size: int = 256) -> dict:
+    """Softmax outputs and truth for every example of a split, in the dataset's stored order.
+
+    Returns {"probs": (N, 2), "label": (N,), "m_high": (N,), "delta_chi2": (N,)} as numpy.
+    Raises EvaluateError when the split cannot be loaded.
+    """
+    import tensorflow as tf
+    import tensorflow_datasets as tfds
+    import lens_tfds  # also registers the builder with TFDS
+    try:
+        lens_tfds.get_config(config)
+    except ValueError as err:
+        raise EvaluateError(str(err)) from None
+    builder = tfds.builder(f"substructure/{config}", data_dir=data_dir)
+    where = data_dir or "the default TFDS folder"
+    # Never build here: a missing config must be an error, not a silent 100k-image simulation.
+    if not builder.is_prepared():
+        raise EvaluateError(
+            f"substructure/{config} is not built in {where}; build it with: tfds build "
+            f"lens_tfds/substructure --config {config}" + (f" --data_dir {data_dir}" if data_dir else ""))
+    try:
+        ds = builder.as_dataset(split=split, shuffle_files=False)
+    except Exception as err:  # tfds raises several types for a bad split name
+        raise EvaluateError(f"cannot load substructure/{config} split {split!r} from {where}: "
+                            f"{err}") from None
+    # Keep only fixed-shape features: the ragged subhalo catalogues cannot be batched.
+    ds = ds.map(lambda ex: {k: ex[k] for k in _FEATURES}).batch(batch_size)
+    ds = ds.prefetch(tf.data.AUTOTUNE)
+    out = {k: [] for k in ("probs", "label", "m_high", "delta_chi2")}
+    for batch in tfds.as_numpy(ds):
+        out["probs"].append(np.asarray(model.predict_on_batch(batch["image"]), np.float64))
+        for k in ("label", "m_high", "delta_chi2"):
+            out[k].append(batch[k])
+    if not out["label"]:
+        raise EvaluateError(f"substructure/{config} split {split!r} is empty")
+    return {k: np.concatenate(v) for k, v in out.items()}
+
+
+def ensure_temperature(run: Path, model, config: str, data_dir, batch_size: int,
+                       refit: bool = False) -> dict:
+    """The run's calibration info, fitting T on `config`'s validation split when needed.
+
+    Reads `RUN/calibration.json`; if it is absent (or `refit`), fits a temperature on the
+    validation split and writes the file (a read-only shipped folder only gets a warning).
+    Returns the calibration dict (at least "temperature" and "fitted_on").
+    """
+    info = None if refit else calibration.read_calibration(run)
+    if info is not None:
+        return info
+    val = predict_split(model, config, data_dir, "validation", batch_size)
+    logits = calibration.logits_from_probs(val["probs"])
+    temperature = calibration.fit_temperature(logits, val["label"])
+    fitted_on = {"config": config, "split": "validation", "n": int(len(val["label"]))}
+    nll_before = calibration.negative_log_likelihood(logits, val["label"], 1.0)
+    nll_after = calibration.negative_log_likelihood(logits, val["label"], temperature)
+    try:
+        path = calibration.write_calibration(run, temperature, fitted_on, nll_before, nll_after)
+        print(f"lens-evaluate: fitted T = {temperature:.4g} on {config} validation "
+              f"(NLL {nll_before:.4f} -> {nll_after:.4f}); wrote {path}", file=sys.stderr)
+    except OSError as err:
+        print(f"lens-evaluate: fitted T = {temperature:.4g} but cannot write it to {run}: {err}",
+              file=sys.stderr)
+    return {"temperature": temperature, "fitted_on": fitted_on,
+            "nll_before": nll_before, "nll_after": nll_after}
+
+
+def evaluate_run(model_dir, config: str | None, data_dir, split: str, out=None,
+                 threshold: float = THRESHOLD, batch_size: int = 256,
+                 refit_calibration: bool = False) -> dict:
+    """Evaluate a run on a split; write metrics.json and the plots into `out`; return metrics.
+
+    `model_dir` None means the shipped network. `config` None means the run's own config.
+    `out` None means eval/<config>; the folder actually used is metrics["out"].
+    Raises runs.RunError or EvaluateError with a message for the user.
+    """
+    run, description = runs.resolve_run(model_dir)
+    print(f"lens-evaluate: using {description}", file=sys.stderr)
+    trained_on = runs.run_config(run)
+    config = config or trained_on
+    if config is None:
+        raise EvaluateError(f"{run / runs.RUN_FILE} names no config; pass --config")
+    model = runs.load_model(run)
+    cal = ensure_temperature(run, model, trained_on or config, data_dir, batch_size,
+                             refit_calibration)
+    data = predict_split(model, config, data_dir, split, batch_size)
+    metrics = {"config": config, "split": split, "model_dir": str(run),
+               "trained_on": trained_on, "decision": "substructure if p_substructure > threshold "
+               "(raw softmax; temperature scaling does not move a 0.5 threshold)"}
+    metrics.update(summarize(data["probs"][:, 1], data["label"], data["m_high"],
+                             data["delta_chi2"], threshold))
+    report = calibration.calibration_report(data["probs"], data["label"], cal["temperature"])
+    report["fitted_on"] = cal.get("fitted_on")
+    metrics["calibration"] = report
+    metrics["plots"] = [ACCURACY_PLOT, RELIABILITY_PLOT]
+    out = Path(out) if out else Path("eval") / config
+    metrics["out"] = str(out)
+    out.mkdir(parents=True, exist_ok=True)
+    metrics = _jsonable(metrics)
+    (out / METRICS_FILE).write_text(json.dumps(metrics, indent=2) + "\n")
+    plot_sensitivity([metrics], [config], out / ACCURACY_PLOT)
+    plot_reliability(metrics, out / RELIABILITY_PLOT)
+    return metrics
+
+
+# ---------------------------------------------------------------- plots
+
+def _mass_label(low: float, high: float) -> str:
+    """Paper-style bin label, e.g. '(1-5)e8' for [1e8, 5e8)."""
+    e = int(math.floor(math.log10(low)))
+    return f"({low / 10**e:g}-{high / 10**e:g})e{e}"
+
+
+def _chi2_label(low, high) -> str:
+    """Bin label such as '4-9' or '>=400' for the delta_chi2 bins ('inf' is the open end)."""
+    return f">={float(low):g}" if high in ("inf", None) or float(high) == math.inf \
+        else f"{float(low):g}-{float(high):g}"
+
+
+def _percent(entry: dict):
+    """(accuracy %, [lower error, upper error] %) of one bin entry; NaNs when the bin is empty."""
+    if not entry.get("n"):
+        return math.nan, (math.nan, math.nan)
+    acc, (lo, hi) = 100 * entry["accuracy"], entry["ci"]
+    return acc, (max(0.0, acc - 100 * lo), max(0.0, 100 * hi - acc))
+
+
+def plot_sensitivity(metrics_list: list[dict], labels: list[str], path) -> None:
+    """Draw the paper's Fig. 4 for one or several evaluations into PNG `path`.
+
+    Left panel: macro-only accuracy, then accuracy per m_high bin; right panel: the same per
+    delta_chi2 bin. 95% Wilson intervals as error bars; several runs side by side.
+    """
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    first = metrics_list[0]
+    panels = [
+        ("substructure_bins", [_mass_label(b["m_low"], b["m_high"]) for b in first["substructure_bins"]],
+         r"$m_{\rm high}$ [M$_\odot$]"),
+        ("delta_chi2_bins", [_chi2_label(b["low"], b["high"]) for b in first["delta_chi2_bins"]],
+         r"ideal-observer $\Delta\chi^2$"),
+    ]
+    fig, axes = plt.subplots(1, 2, figsize=(13, 4.8), sharey=True)
+    width = 0.6 / max(1, len(metrics_list))
+    for ax, (key, ticks, xlabel) in zip(axes, panels):
+        for j, (metrics, label) in enumerate(zip(metrics_list, labels)):
+            shift = (j - (len(metrics_list) - 1) / 2) * width
+            entries = [metrics["macro_only"]] + metrics[key]
+            acc, err = zip(*(_percent(e) for e in entries))
+            x = np.arange(len(entries)) + shift
+            line = ax.errorbar(x[1:], acc[1:], yerr=np.array(err[1:]).T, marker="o", capsize=3,
+                               label=label)
+            ax.errorbar(x[:1], acc[:1], yerr=np.array(err[:1]).T, marker="s", capsize=3,
+                        color=line[0].get_color(), linestyle="none")
+        ax.axvline(0.5, color="0.6", linewidth=0.8)
+        for level in (50, 75):
+            ax.axhline(level, color="0.8", linestyle="--", linewidth=0.8, zorder=0)
+        ax.set_xticks(np.arange(len(ticks) + 1), ["macro-only"] + ticks, rotation=30)
+        ax.set_xlabel(xlabel)
+        ax.set_ylim(0, 102)
+        ax.grid(axis="y", alpha=0.3)
+    axes[0].set_ylabel("accuracy [%] (95% Wilson intervals)")
+    axes[0].legend(loc="lower right", fontsize="small")
+    split = first.get("split", "")
+    fig.suptitle(f"Classification accuracy, {split} split, threshold {first['threshold']:g}")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def plot_reliability(metrics: dict, path) -> None:
+    """Reliability diagram (raw and temperature-scaled) of one evaluation into PNG `path`."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    cal = metrics["calibration"]
+    fig, ax = plt.subplots(figsize=(5.2, 5))
+    ax.plot([0, 1], [0, 1], color="0.6", linestyle="--", label="perfect calibration")
+    for key, name, ece in (("reliability_raw", "raw", cal["ece_raw"]),
+                           ("reliability_calibrated", f"T = {cal['temperature']:.3g}",
+                            cal["ece_calibrated"])):
+        filled = [b for b in cal[key] if b["n"]]
+        ax.plot([b["mean_p"] for b in filled], [b["fraction_positive"] for b in filled],
+                marker="o", label=f"{name} (ECE {ece:.3f})")
+    ax.set_xlabel("mean predicted p_substructure")
+    ax.set_ylabel("fraction with substructure")
+    ax.set_xlim(0, 1)
+    ax.set_ylim(0, 1)
+    ax.legend(loc="upper left", fontsize="small")
+    ax.set_title(f"Reliability, {metrics.get('config', '')} {metrics.get('split', '')}")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def compare(metrics_paths: list, labels: list[str] | None, out) -> None:
+    """Overlay several metrics.json files (e.g. three noise levels) on one Fig. 4 PNG `out`.
+
+    Labels default to each file's config name. Raises EvaluateError for unreadable files,
+    mismatched bins or a wrong number of labels.
+    """
+    metrics_list = []
+    for path in metrics_paths:
+        try:
+            metrics = json.loads(Path(path).read_text())
+            metrics["macro_only"], metrics["substructure_bins"], metrics["delta_chi2_bins"]
+        except (OSError, ValueError, KeyError, TypeError) as err:
+            raise EvaluateError(f"{path}: not a lens-evaluate metrics.json ({err})") from None
+        metrics_list.append(metrics)
+    edges = [[(b["m_low"], b["m_high"]) for b in m["substructure_bins"]] for m in metrics_list]
+    if any(e != edges[0] for e in edges):
+        raise EvaluateError("the metrics files use different m_high bins; cannot overlay them")
+    if labels is None:
+        labels = [m.get("config", str(p)) for m, p in zip(metrics_list, metrics_paths)]
+    elif len(labels) != len(metrics_list):
+        raise EvaluateError(f"{len(labels)} --labels for {len(metrics_list)} metrics files")
+    Path(out).parent.mkdir(parents=True, exist_ok=True)
+    plot_sensitivity(metrics_list, labels, out)
+
+
+# ---------------------------------------------------------------- command line
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="lens-evaluate",
+        description="Accuracy per m_high bin (the paper's Fig. 4), per ideal-observer delta_chi2 "
+                    "bin, ROC AUC and calibration of a trained network on a dataset split; or, "
+                    "with --compare, several such evaluations on one figure.")
+    parser.add_argument("--model_dir", default=None,
+                        help="lens-fit run folder; default: the network shipped for "
+                             f"{runs.DEFAULT_SHIPPED}")
+    parser.add_argument("--config", default=None,
+                        help="dataset config to evaluate on (default: the run's own config)")
+    parser.add_argument("--data_dir", default=None, help="TFDS data folder (default: TFDS's own)")
+    parser.add_argument("--split", default="test", help="split to evaluate (default: test)")
+    parser.add_argument("--out", default=None,
+                        help="output folder (default eval/<config>); with --compare, the PNG file")
+    parser.add_argument("--threshold", type=float, default=THRESHOLD,
+                        help="decision threshold on p_substructure (default 0.5, as the paper)")
+    parser.add_argument("--batch_size", type=int, default=256)
+    parser.add_argument("--refit_calibration", action="store_true",
+                        help="fit the temperature again even if RUN/calibration.json exists")
+    parser.add_argument("--compare", nargs="+", metavar="METRICS_JSON", default=None,
+                        help="draw these metrics.json files on one figure written to --out")
+    parser.add_argument("--labels", nargs="+", default=None,
+                        help="legend labels for --compare (default: each file's config)")
+    return parser
+
+
+def main(argv=None) -> int:
+    """Run lens-evaluate on `argv` (default sys.argv[1:]); returns the exit status."""
+    args = _parser().parse_args(argv)
+    try:
+        if args.compare:
+            if not args.out:
+                raise EvaluateError("--compare needs --out FIGURE.png")
+            compare(args.compare, args.labels, args.out)
+            print(f"lens-evaluate: wrote {args.out}", file=sys.stderr)
+            return 0
+        if not 0.0 < args.threshold < 1.0:
+            raise EvaluateError(f"--threshold {args.threshold} must lie strictly between 0 and 1")
+        metrics = evaluate_run(args.model_dir, args.config, args.data_dir, args.split, args.out,
+                               args.threshold, args.batch_size, args.refit_calibration)
+    except (runs.RunError, EvaluateError) as err:
+        print(f"lens-evaluate: {err}", file=sys.stderr)
+        return 2
+    cal = metrics["calibration"]
+    print(f"lens-evaluate: {metrics['config']} {metrics['split']}: accuracy {metrics['accuracy']:.4f}, "
+          f"macro-only {metrics['macro_only']['accuracy']}, AUC {metrics['roc_auc']}, "
+          f"ECE {cal['ece_raw']:.4f} raw / {cal['ece_calibrated']:.4f} at T = "
+          f"{cal['temperature']:.4g}; wrote {metrics['out']}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

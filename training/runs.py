@@ -1,0 +1,77 @@
+"""Find and open a trained network: a RUN folder from `lens-fit`, or one shipped with the package.
+
+A RUN folder holds `model.keras`, `run.json` (with at least {"config": name}) and optionally
+`calibration.json`. Shipped networks are RUN folders inside the package, at
+`training/shipped/<config>/`; `lens-predict` and `lens-evaluate` use `DEFAULT_SHIPPED` when no
+`--model_dir` is given. Nothing is shipped until a network has been trained and checked, so the
+absence of one is reported as such rather than replaced by an untrained network.
+"""
+from __future__ import annotations
+
+import json
+from importlib import resources
+from pathlib import Path
+
+MODEL_FILE = "model.keras"
+RUN_FILE = "run.json"
+DEFAULT_SHIPPED = "nsub_p01"
+
+
+class RunError(Exception):
+    """A RUN folder (or the shipped network) is missing or unusable; the message says why."""
+
+
+def shipped_dir(config: str = DEFAULT_SHIPPED) -> Path:
+    """Path of the package-data folder where the shipped network of `config` lives (or would)."""
+    return Path(str(resources.files("training").joinpath("shipped", config)))
+
+
+def resolve_run(model_dir: str | None, config: str = DEFAULT_SHIPPED) -> tuple[Path, str]:
+    """(RUN folder, description) for `model_dir`, or for the shipped network when it is None.
+
+    The description names the network for messages ("RUN" or "shipped nsub_p01 network at ...").
+    Raises RunError when the folder has no model.keras, saying how to get one.
+    """
+    if model_dir is None:
+        run = shipped_dir(config)
+        if not (run / MODEL_FILE).is_file():
+            raise RunError(
+                f"no network is shipped with this package yet (looked for {run / MODEL_FILE}); "
+                f"train one with lens-fit and pass --model_dir RUN")
+        return run, f"the shipped {config} network at {run}"
+    run = Path(model_dir)
+    if not run.is_dir():
+        raise RunError(f"--model_dir {run}: no such folder")
+    if not (run / MODEL_FILE).is_file():
+        raise RunError(f"--model_dir {run}: no {MODEL_FILE} in it (is it a lens-fit run folder?)")
+    return run, str(run)
+
+
+def run_config(run: Path) -> str | None:
+    """The dataset config name recorded in `RUN/run.json`, or None when absent or unreadable."""
+    try:
+        return json.loads((Path(run) / RUN_FILE).read_text()).get("config")
+    except (OSError, ValueError, AttributeError):
+        return None
+
+
+def load_model(run: Path):
+    """The keras.Model of `RUN/model.keras`, checked to map (79, 79, 1) images to 2 outputs.
+
+    Raises RunError when the file cannot be loaded or has the wrong shape.
+    """
+    import keras
+    try:
+        # Registers the project's custom layers (if any) before deserialising.
+        import models  # noqa: F401
+    except ImportError:
+        pass
+    path = Path(run) / MODEL_FILE
+    try:
+        model = keras.models.load_model(path)
+    except Exception as err:  # keras raises many types; any of them means "unusable file"
+        raise RunError(f"{path}: cannot load the network ({type(err).__name__}: {err})") from None
+    in_shape, out_shape = tuple(model.input_shape[1:]), tuple(model.output_shape[1:])
+    if in_shape != (79, 79, 1) or out_shape != (2,):
+        raise RunError(f"{path}: network maps {in_shape} to {out_shape}, want (79, 79, 1) to (2,)")
+    return model
