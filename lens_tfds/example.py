@@ -128,10 +128,10 @@ def generate_example(config_name: str, split: str, index: int) -> dict:
     return generate_from_seed(get_config(config_name), example_seed(split, index))
 
 
-def keyed_example(index: int, config_name: str, split: str) -> tuple[int, dict]:
+def keyed_example(index: int, config: VariantConfig, split: str) -> tuple[int, dict]:
     """(index, example): what the builder writes. It lives here, not in the builder module,
     because Beam pickles it by module name and `tfds build` imports the builder under another."""
-    return index, generate_example(config_name, split, index)
+    return index, generate_from_seed(config, example_seed(split, index))
 
 
 def _truth(example: dict, config: VariantConfig):

@@ -71,10 +71,10 @@ class Builder(tfds.core.GeneratorBasedBuilder):
         return {split: self._generate_examples(split, n) for split, n in sizes.items()}
 
     def _generate_examples(self, split: str, num_examples: int):
-        name = self.builder_config.name
+        variant = self.builder_config.variant
         if getattr(self, "_use_beam", False):
             beam = tfds.core.lazy_imports.apache_beam
             n = min(num_examples, self._max_examples or num_examples)
             return (f"Indices {split}" >> beam.Create(range(n))
-                    | f"Simulate {split}" >> beam.Map(example_lib.keyed_example, config_name=name, split=split))
-        return (example_lib.keyed_example(i, name, split) for i in range(num_examples))
+                    | f"Simulate {split}" >> beam.Map(example_lib.keyed_example, config=variant, split=split))
+        return (example_lib.keyed_example(i, variant, split) for i in range(num_examples))
