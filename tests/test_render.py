@@ -1,0 +1,73 @@
+"""The fast renderer against lenstronomy's plain path on the same truths."""
+import numpy as np
+import pytest
+from lenstronomy.LensModel.Profiles.nfw import NFW
+
+import lens_tfds
+from lens_tfds import cosmology, render
+from lens_tfds.config import CONFIGS
+
+
+def test_nfw_deflection_matches_lenstronomy():
+    rng = np.random.default_rng(0)
+    x, y = rng.uniform(-2.5, 2.5, (2, 3000))
+    mass = 10 ** rng.uniform(6, 11, 7)
+    rs, alpha = cosmology.nfw_angles(mass, 15.0, 0.2, 0.6)
+    cx, cy = rng.uniform(-2, 2, (2, 7))
+    # include points exactly at u = 1 and very close to a centre
+    x[:2], y[:2] = cx[0] + rs[0], cy[0]
+    x[2], y[2] = cx[1] + 1e-9, cy[1]
+    ax, ay = render.nfw_deflection(x, y, cx, cy, rs, alpha)
+    lx = sum(NFW().derivatives(x.copy(), y.copy(), rs[i], alpha[i], cx[i], cy[i])[0] for i in range(7))
+    ly = sum(NFW().derivatives(x.copy(), y.copy(), rs[i], alpha[i], cx[i], cy[i])[1] for i in range(7))
+    np.testing.assert_allclose(ax, lx, rtol=1e-9, atol=1e-14)
+    np.testing.assert_allclose(ay, ly, rtol=1e-9, atol=1e-14)
+
+
+def test_nfw_angles_match_lenscosmo_one_by_one():
+    masses = np.array([1e6, 1e8, 1e11])
+    rs, alpha = cosmology.nfw_angles(masses, 15.0, 0.2, 0.6)
+    lc = cosmology.lens_cosmo(0.2, 0.6)
+    for m, r, a in zip(masses, rs, alpha):
+        np.testing.assert_allclose((r, a), lc.nfw_physical2angle(m, 15.0), rtol=1e-12)
+
+
+def test_host_mass_matches_numerical_sis_mass():
+    m = cosmology.host_mass(1.0, 5.0, 0.2, 0.6)
+    assert 3.8e11 < m < 3.9e11
+    # midpoint rule on a grid that avoids r = 0
+    n = 2000
+    c = (np.arange(n) + 0.5) / n * 5 - 2.5
+    x, y = np.meshgrid(c, c)
+    kappa_sum = (1 / (2 * np.hypot(x, y))).sum() * (5 / n) ** 2
+    np.testing.assert_allclose(m, kappa_sum * cosmology.sigma_crit_arcsec2(0.2, 0.6), rtol=2e-3)
+
+
+@pytest.mark.parametrize("name,index", [("single_p01", 3), ("nsub_p01", 3), ("fsub_p01", 1), ("anywhere_p01", 1),
+                                        ("single_p01", 0)])
+def test_fast_renderer_matches_converged_lenstronomy(name, index):
+    """render_noiseless against lenstronomy at supersampling 8 with the PSF on the fine grid:
+    the spec allows 0.25 of the 1%-noise sigma (RMS); we ask for 0.05."""
+    ex = lens_tfds.generate_example(name, "train", index)
+    fast = lens_tfds.render_noiseless(ex)
+    ref = lens_tfds.render_reference(ex)
+    assert np.isfinite(fast).all()
+    sigma = float(ex["noise"]["sigma"]) / float(ex["noise"]["p"]) * 0.01
+    rms = np.sqrt(np.mean((fast - ref) ** 2))
+    assert rms <= 0.05 * sigma, (rms / sigma)
+    # and the difference is a real check: the plain path at supersampling 2 is far worse
+    coarse = lens_tfds.render_reference(ex, supersampling_factor=2, supersampling_convolution=False)
+    assert np.sqrt(np.mean((coarse - ref) ** 2)) > 5 * rms
+
+
+def test_units_counts_per_pixel():
+    """Pixels hold counts/s: with a negligible lens, the image sums to the source's total flux
+    (lenstronomy's closed form for a Sersic profile)."""
+    cfg = CONFIGS["single_p01"]
+    lens = dict(theta_E=1e-6, center_x=0.0, center_y=0.0, e1=0.0, e2=0.0)
+    src = {k: np.array([v]) for k, v in dict(R_sersic=0.3, n_sersic=1.0, e1=0.0, e2=0.0, center_x=0.0,
+                                             center_y=0.0, amp=1.0).items()}
+    img = render.render(cfg, lens, None, src)
+    from lenstronomy.LightModel.Profiles.sersic import SersicElliptic
+    total = SersicElliptic().total_flux(amp=1.0, R_sersic=0.3, n_sersic=1.0, e1=0.0, e2=0.0)
+    np.testing.assert_allclose(img.sum(), total, rtol=1e-3)
