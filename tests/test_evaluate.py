@@ -160,6 +160,14 @@ def test_lens_evaluate_writes_metrics_schema_plots_and_calibration(data_dir, tmp
                           "--config", CONFIG]) == 0
     assert json.loads((out2 / "metrics.json").read_text())["calibration"]["temperature"] == 7.0
 
+    # A calibration fitted for another model.keras (a retrained run) is fitted again.
+    (run / "calibration.json").write_text(json.dumps({"temperature": 7.0, "model_sha256": "0" * 64}))
+    assert evaluate.main(["--model_dir", str(run), "--data_dir", data_dir,
+                          "--out", str(tmp_path / "eval3")]) == 0
+    refitted = json.loads((run / "calibration.json").read_text())
+    assert refitted["temperature"] == pytest.approx(stored["temperature"])
+    assert refitted["model_sha256"] == runs.model_digest(run)
+
     # --compare overlays both on one figure.
     fig = tmp_path / "cmp" / "fig.png"
     assert evaluate.main(["--compare", str(out / "metrics.json"), str(out2 / "metrics.json"),
@@ -188,3 +196,14 @@ def test_lens_evaluate_errors_are_one_clear_line(data_dir, tmp_path, capsys, mon
     monkeypatch.setattr(runs, "shipped_dir", lambda config=runs.DEFAULT_SHIPPED: tmp_path / "none")
     assert evaluate.main(["--data_dir", data_dir]) == 2
     assert "no network is shipped" in capsys.readouterr().err
+
+
+def test_run_config_reads_both_run_json_layouts(tmp_path):
+    (tmp_path / "run.json").write_text(json.dumps({"config": "nsub_p10"}))
+    assert runs.run_config(tmp_path) == "nsub_p10"
+    # lens-fit records its arguments under "args".
+    (tmp_path / "run.json").write_text(json.dumps({"status": "finished",
+                                                   "args": {"config": "fsub_p33"}}))
+    assert runs.run_config(tmp_path) == "fsub_p33"
+    (tmp_path / "run.json").write_text("[]")
+    assert runs.run_config(tmp_path) is None

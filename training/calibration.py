@@ -141,18 +141,31 @@ def read_calibration(run_dir) -> dict | None:
 
 
 def write_calibration(run_dir, temperature: float, fitted_on: dict, nll_before: float,
-                      nll_after: float) -> Path:
+                      nll_after: float, model_sha256: str | None = None) -> Path:
     """Write `RUN/calibration.json` and return its path.
 
     `fitted_on` says where T came from (e.g. {"config", "split", "n"}); the two NLLs are those of
     that split before and after scaling, so the file documents that the fit helped.
+    `model_sha256` ties T to the model.keras it was fitted for (see `matches_model`).
     """
     path = Path(run_dir) / CALIBRATION_FILE
-    path.write_text(json.dumps({
+    record = {
         "temperature": float(temperature),
         "method": "temperature scaling of log softmax probabilities, minimising NLL",
         "fitted_on": fitted_on,
         "nll_before": float(nll_before),
         "nll_after": float(nll_after),
-    }, indent=2) + "\n")
+    }
+    if model_sha256:
+        record["model_sha256"] = model_sha256
+    path.write_text(json.dumps(record, indent=2) + "\n")
     return path
+
+
+def matches_model(info: dict, model_sha256: str) -> bool:
+    """False when calibration `info` names a different model.keras digest (a retrained run).
+
+    A file without a digest (written by hand) is trusted.
+    """
+    recorded = info.get("model_sha256")
+    return recorded is None or recorded == model_sha256

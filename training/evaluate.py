@@ -189,13 +189,18 @@ def ensure_temperature(run: Path, model, config: str, data_dir, batch_size: int,
                        refit: bool = False) -> dict:
     """The run's calibration info, fitting T on `config`'s validation split when needed.
 
-    Reads `RUN/calibration.json`; if it is absent (or `refit`), fits a temperature on the
+    Reads `RUN/calibration.json`; if it is absent, fitted for another model.keras, or `refit`
+    is set, fits a temperature on the
     validation split and writes the file (a read-only shipped folder only gets a warning).
     Returns the calibration dict (at least "temperature" and "fitted_on").
     """
+    digest = runs.model_digest(run)
     info = None if refit else calibration.read_calibration(run)
-    if info is not None:
+    if info is not None and calibration.matches_model(info, digest):
         return info
+    if info is not None:
+        print(f"lens-evaluate: {run / calibration.CALIBRATION_FILE} was fitted for another "
+              f"model.keras (retrained?); fitting it again", file=sys.stderr)
     val = predict_split(model, config, data_dir, "validation", batch_size)
     logits = calibration.logits_from_probs(val["probs"])
     temperature = calibration.fit_temperature(logits, val["label"])
@@ -203,14 +208,15 @@ def ensure_temperature(run: Path, model, config: str, data_dir, batch_size: int,
     nll_before = calibration.negative_log_likelihood(logits, val["label"], 1.0)
     nll_after = calibration.negative_log_likelihood(logits, val["label"], temperature)
     try:
-        path = calibration.write_calibration(run, temperature, fitted_on, nll_before, nll_after)
+        path = calibration.write_calibration(run, temperature, fitted_on, nll_before, nll_after,
+                                             digest)
         print(f"lens-evaluate: fitted T = {temperature:.4g} on {config} validation "
               f"(NLL {nll_before:.4f} -> {nll_after:.4f}); wrote {path}", file=sys.stderr)
     except OSError as err:
         print(f"lens-evaluate: fitted T = {temperature:.4g} but cannot write it to {run}: {err}",
               file=sys.stderr)
-    return {"temperature": temperature, "fitted_on": fitted_on,
-            "nll_before": nll_before, "nll_after": nll_after}
+    return {"temperature": temperature, "fitted_on": fitted_on, "nll_before": nll_before,
+            "nll_after": nll_after, "model_sha256": digest}
 
 
 def evaluate_run(model_dir, config: str | None, data_dir, split: str, out=None,
@@ -416,11 +422,17 @@ def main(argv=None) -> int:
         print(f"lens-evaluate: {err}", file=sys.stderr)
         return 2
     cal = metrics["calibration"]
-    print(f"lens-evaluate: {metrics['config']} {metrics['split']}: accuracy {metrics['accuracy']:.4f}, "
-          f"macro-only {metrics['macro_only']['accuracy']}, AUC {metrics['roc_auc']}, "
-          f"ECE {cal['ece_raw']:.4f} raw / {cal['ece_calibrated']:.4f} at T = "
-          f"{cal['temperature']:.4g}; wrote {metrics['out']}", file=sys.stderr)
+    print(f"lens-evaluate: {metrics['config']} {metrics['split']}: accuracy "
+          f"{_fmt(metrics['accuracy'])}, macro-only {_fmt(metrics['macro_only']['accuracy'])}, "
+          f"AUC {_fmt(metrics['roc_auc'])}, ECE {_fmt(cal['ece_raw'])} raw / "
+          f"{_fmt(cal['ece_calibrated'])} at T = {cal['temperature']:.4g}; wrote {metrics['out']}",
+          file=sys.stderr)
     return 0
+
+
+def _fmt(value) -> str:
+    """A metric for the console: 4 decimals, or 'n/a' for a missing (None) value."""
+    return "n/a" if value is None else f"{value:.4f}"
 
 
 if __name__ == "__main__":

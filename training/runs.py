@@ -8,7 +8,9 @@ absence of one is reported as such rather than replaced by an untrained network.
 """
 from __future__ import annotations
 
+import hashlib
 import json
+import os
 from importlib import resources
 from pathlib import Path
 
@@ -48,11 +50,20 @@ def resolve_run(model_dir: str | None, config: str = DEFAULT_SHIPPED) -> tuple[P
 
 
 def run_config(run: Path) -> str | None:
-    """The dataset config name recorded in `RUN/run.json`, or None when absent or unreadable."""
+    """The dataset config name recorded in `RUN/run.json`, or None when absent or unreadable.
+
+    Read from the top-level "config" key, or from "args" → "config" as lens-fit records it.
+    """
     try:
-        return json.loads((Path(run) / RUN_FILE).read_text()).get("config")
+        record = json.loads((Path(run) / RUN_FILE).read_text())
+        return record.get("config") or record.get("args", {}).get("config")
     except (OSError, ValueError, AttributeError):
         return None
+
+
+def model_digest(run: Path) -> str:
+    """SHA-256 (hex) of `RUN/model.keras`: identifies the network a calibration was fitted for."""
+    return hashlib.sha256((Path(run) / MODEL_FILE).read_bytes()).hexdigest()
 
 
 def load_model(run: Path):
@@ -60,6 +71,9 @@ def load_model(run: Path):
 
     Raises RunError when the file cannot be loaded or has the wrong shape.
     """
+    # TensorFlow's C++ start-up notes (oneDNN, CPU features) would bury the tools' own
+    # messages on stderr; users can still ask for them by setting the variable themselves.
+    os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
     import keras
     try:
         # Registers the project's custom layers (if any) before deserialising.
