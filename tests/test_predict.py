@@ -1,0 +1,184 @@
+"""lens-predict on good and bad FITS / .npy files, with and without calibration or a shipped net."""
+import csv
+import json
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from astropy.io import fits
+
+from training import calibration, predict, runs
+
+
+def _sigmoid(x):
+    return 1 / (1 + np.exp(-np.asarray(x, dtype=np.float64)))
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    """A RUN folder whose network gives p_substructure = sigmoid(mean pixel value), exactly."""
+    import keras
+    inp = keras.Input((79, 79, 1))
+    dense = keras.layers.Dense(2, activation="softmax")
+    model = keras.Model(inp, dense(keras.layers.Flatten()(inp)))
+    kernel = np.zeros((79 * 79, 2), "float32")
+    kernel[:, 1] = 1 / (79 * 79)
+    dense.set_weights([kernel, np.zeros(2, "float32")])
+    run = tmp_path_factory.mktemp("run")
+    model.save(run / "model.keras")
+    (run / "run.json").write_text(json.dumps({"config": "nsub_p01"}))
+    return run
+
+
+def _const(*values, shape=(79, 79)):
+    """A stack of images, each filled with one of `values`."""
+    return np.stack([np.full(shape, v, np.float32) for v in values])
+
+
+def test_read_images_accepts_single_images_and_stacks(tmp_path):
+    np.save(tmp_path / "one.npy", _const(0.5)[0])
+    np.save(tmp_path / "chan.npy", _const(0.5)[0][..., None])
+    np.save(tmp_path / "stack.npy", _const(1, 2, 3)[..., None].astype(np.float64))
+    fits.PrimaryHDU(_const(1, 2)).writeto(tmp_path / "stack.fits")
+    # Primary HDU without data and the image in the first extension, as survey cutouts often are.
+    fits.HDUList([fits.PrimaryHDU(), fits.ImageHDU(_const(4)[0].astype(">f8"))]).writeto(
+        tmp_path / "ext.fits")
+    shapes = {name: predict.read_images(tmp_path / name).shape
+              for name in ("one.npy", "chan.npy", "stack.npy", "stack.fits", "ext.fits")}
+    assert shapes == {"one.npy": (1, 79, 79, 1), "chan.npy": (1, 79, 79, 1),
+                      "stack.npy": (3, 79, 79, 1), "stack.fits": (2, 79, 79, 1),
+                      "ext.fits": (1, 79, 79, 1)}
+    ext = predict.read_images(tmp_path / "ext.fits")
+    assert ext.dtype == np.float32 and float(ext.max()) == 4.0
+
+
+def _bad_files(folder):
+    """One file of each bad kind, with the phrase its message must contain."""
+    np.save(folder / "wrong_shape.npy", np.zeros((80, 80), np.float32))
+    nan = _const(0.1, 0.2, 0.3)
+    nan[1, 3, 4] = np.nan
+    np.save(folder / "nan.npy", nan)
+    inf = _const(0.1)
+    inf[0, 0, 0] = np.inf
+    fits.PrimaryHDU(inf).writeto(folder / "inf.fits")
+    (folder / "text.fits").write_text("this is not a FITS file\n")
+    fits.BinTableHDU.from_columns([fits.Column(name="a", format="E", array=np.zeros(3))]).writeto(
+        folder / "table.fits")
+    np.save(folder / "objects.npy", np.array([{"a": 1}], dtype=object))
+    np.save(folder / "strings.npy", np.array(["a", "b"]))
+    (folder / "image.png").write_bytes(b"\x89PNG\r\n\x1a\n")
+    return {
+        "wrong_shape.npy": "shape (80, 80) is not a 79x79 image",
+        "nan.npy": "1 NaN or inf pixel(s) (image 1 of 3)",
+        "inf.fits": "1 NaN or inf pixel(s)",
+        "text.fits": "not a readable FITS file",
+        "table.fits": "no image HDU",
+        "objects.npy": "not a readable .npy array",
+        "strings.npy": "not real numbers",
+        "image.png": "unsupported file type",
+        "missing.npy": "no such file",
+    }
+
+
+def test_read_images_names_each_bad_kind(tmp_path):
+    for name, phrase in _bad_files(tmp_path).items():
+        with pytest.raises(predict.ImageFileError) as err:
+            predict.read_images(tmp_path / name)
+        assert phrase in str(err.value), (name, str(err.value))
+
+
+def test_lens_predict_keeps_good_results_when_some_files_are_bad(run_dir, tmp_path, capsys):
+    bad = _bad_files(tmp_path)
+    np.save(tmp_path / "good.npy", _const(2.0)[0])
+    fits.PrimaryHDU(_const(-1.0, 0.0, 3.0)).writeto(tmp_path / "stack.fits")
+    files = [tmp_path / "good.npy", *[tmp_path / n for n in bad], tmp_path / "stack.fits"]
+    out_csv = tmp_path / "p.csv"
+    status = predict.main(["--model_dir", str(run_dir), "--out", str(out_csv),
+                           *map(str, files)])
+    captured = capsys.readouterr()
+    assert status == predict.EXIT_BAD_FILE
+
+    expected = [(str(tmp_path / "good.npy"), 0, _sigmoid(2.0))] + [
+        (str(tmp_path / "stack.fits"), i, _sigmoid(v)) for i, v in enumerate((-1.0, 0.0, 3.0))]
+    lines = [line.split("\t") for line in captured.out.splitlines()]
+    assert [(f, int(i)) for f, i, _ in lines] == [(f, i) for f, i, _ in expected]
+    np.testing.assert_allclose([float(p) for *_, p in lines], [p for *_, p in expected], atol=1e-4)
+
+    with open(out_csv, newline="") as handle:
+        rows = list(csv.DictReader(handle))
+    assert list(rows[0]) == ["file", "index", "p_substructure"]
+    assert [(r["file"], int(r["index"])) for r in rows] == [(f, i) for f, i, _ in expected]
+    np.testing.assert_allclose([float(r["p_substructure"]) for r in rows],
+                               [p for *_, p in expected], atol=1e-4)
+
+    messages = {line.split(": ")[1]: line for line in captured.err.splitlines()}
+    for name, phrase in bad.items():
+        assert phrase in messages[str(tmp_path / name)]  # one line, naming file and problem
+    assert f"{len(bad)} of {len(files)} file(s) could not be classified" in captured.err
+    assert "Traceback" not in captured.err
+    assert f"using {run_dir}" in captured.err
+
+
+def test_lens_predict_applies_stored_temperature(run_dir, tmp_path, capsys):
+    calibrated = tmp_path / "run"
+    shutil.copytree(run_dir, calibrated)
+    calibration.write_calibration(calibrated, 2.0, {"config": "nsub_p01", "split": "validation"},
+                                  0.7, 0.6, model_sha256=runs.model_digest(calibrated))
+    np.save(tmp_path / "x.npy", _const(3.0, -2.0))
+    assert predict.main(["--model_dir", str(calibrated), str(tmp_path / "x.npy")]) == 0
+    captured = capsys.readouterr()
+    # Logit difference v divided by T = 2.
+    np.testing.assert_allclose([float(line.split("\t")[2]) for line in captured.out.splitlines()],
+                               _sigmoid([1.5, -1.0]), atol=1e-4)
+    assert "applying temperature T = 2" in captured.err
+
+    # A temperature fitted for another model.keras (the run was retrained) is not applied.
+    calibration.write_calibration(calibrated, 2.0, {}, 0.7, 0.6, model_sha256="0" * 64)
+    assert predict.main(["--model_dir", str(calibrated), str(tmp_path / "x.npy")]) == 0
+    captured = capsys.readouterr()
+    assert "fitted for another model.keras" in captured.err
+    np.testing.assert_allclose([float(line.split("\t")[2]) for line in captured.out.splitlines()],
+                               _sigmoid([3.0, -2.0]), atol=1e-4)
+
+    assert predict.main(["--model_dir", str(calibrated), "--no_calibration",
+                         str(tmp_path / "x.npy")]) == 0
+    raw = [float(line.split("\t")[2]) for line in capsys.readouterr().out.splitlines()]
+    np.testing.assert_allclose(raw, _sigmoid([3.0, -2.0]), atol=1e-4)
+
+
+def test_shipped_network_is_used_when_present_and_its_absence_is_an_error(
+        run_dir, tmp_path, capsys, monkeypatch):
+    np.save(tmp_path / "x.npy", _const(1.0)[0])
+    shipped = tmp_path / "shipped"
+    monkeypatch.setattr(runs, "shipped_dir", lambda config=runs.DEFAULT_SHIPPED: shipped / config)
+
+    assert predict.main([str(tmp_path / "x.npy")]) == predict.EXIT_NO_NETWORK
+    captured = capsys.readouterr()
+    assert "no network is shipped with this package yet" in captured.err
+    assert captured.out == ""
+
+    shutil.copytree(run_dir, shipped / "nsub_p01")
+    assert predict.main([str(tmp_path / "x.npy")]) == 0
+    captured = capsys.readouterr()
+    assert "using the shipped nsub_p01 network" in captured.err
+    assert float(captured.out.split("\t")[2]) == pytest.approx(_sigmoid(1.0), abs=1e-4)
+
+
+def test_console_script_exit_status_and_clean_errors(run_dir, tmp_path):
+    np.save(tmp_path / "good.npy", _const(0.0)[0])
+    np.save(tmp_path / "bad.npy", np.zeros((3, 3)))
+    result = subprocess.run(
+        [sys.executable, "-m", "training.predict", "--model_dir", str(run_dir),
+         str(tmp_path / "good.npy"), str(tmp_path / "bad.npy")],
+        capture_output=True, text=True, timeout=120)
+    assert result.returncode == 1
+    assert result.stdout == f"{tmp_path / 'good.npy'}\t0\t0.500000\n"
+    assert f"{tmp_path / 'bad.npy'}: shape (3, 3)" in result.stderr
+    assert "Traceback" not in result.stderr
+
+    missing = subprocess.run([sys.executable, "-m", "training.predict", "--model_dir",
+                              str(tmp_path / "no_run"), str(tmp_path / "good.npy")],
+                             capture_output=True, text=True, timeout=120)
+    assert missing.returncode == 2 and "no such folder" in missing.stderr
