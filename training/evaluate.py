@@ -9,6 +9,13 @@ and `reliability.png`. If `RUN/calibration.json` is missing it first fits a temp
 validation split of the run's own config and writes that file. The second form draws several
 metrics.json files on one figure, as the paper's panels compare noise levels.
 
+metrics.json: "config", "split", "model_dir", "trained_on", "threshold", "n", "accuracy",
+"roc_auc", "macro_only" {n, k, accuracy, ci}, "substructure_bins" [{m_low, m_high, n, k,
+accuracy, ci}], "substructure_outside_bins", "delta_chi2_bins" [{low, high, ...}] (the last
+"high" is the string "inf"), "calibration" (see calibration.calibration_report, plus
+"fitted_on"), "plots". `ci` is the 95% Wilson interval [low, high]; empty bins hold n = 0 and
+null accuracy and ci. Bins are [low, high), the last one closed.
+
 The numbers come from pure numpy functions (`wilson_interval`, `binned_accuracy`, `roc_auc`,
 `summarize`) that know nothing of files or networks.
 """
@@ -360,9 +367,12 @@ def compare(metrics_paths: list, labels: list[str] | None, out) -> None:
     for path in metrics_paths:
         try:
             metrics = json.loads(Path(path).read_text())
-            metrics["macro_only"], metrics["substructure_bins"], metrics["delta_chi2_bins"]
-        except (OSError, ValueError, KeyError, TypeError) as err:
+            missing = [k for k in ("threshold", "macro_only", "substructure_bins",
+                                   "delta_chi2_bins") if k not in metrics]
+        except (OSError, ValueError, TypeError) as err:
             raise EvaluateError(f"{path}: not a lens-evaluate metrics.json ({err})") from None
+        if missing:
+            raise EvaluateError(f"{path}: not a lens-evaluate metrics.json (lacks {missing})")
         metrics_list.append(metrics)
     edges = [[(b["m_low"], b["m_high"]) for b in m["substructure_bins"]] for m in metrics_list]
     if any(e != edges[0] for e in edges):
@@ -406,7 +416,10 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     """Run lens-evaluate on `argv` (default sys.argv[1:]); returns the exit status."""
-    args = _parser().parse_args(argv)
+    parser = _parser()
+    args = parser.parse_args(argv)
+    if args.batch_size <= 0:
+        parser.error(f"--batch_size {args.batch_size} must be positive")
     try:
         if args.compare:
             if not args.out:
@@ -420,6 +433,9 @@ def main(argv=None) -> int:
                                args.threshold, args.batch_size, args.refit_calibration)
     except (runs.RunError, EvaluateError) as err:
         print(f"lens-evaluate: {err}", file=sys.stderr)
+        return 2
+    except OSError as err:  # an unwritable --out, a full disk
+        print(f"lens-evaluate: cannot write {err.filename}: {err.strerror}", file=sys.stderr)
         return 2
     cal = metrics["calibration"]
     print(f"lens-evaluate: {metrics['config']} {metrics['split']}: accuracy "

@@ -108,7 +108,7 @@ def _parser() -> argparse.ArgumentParser:
                     "holds dark-matter substructure. One line per image on stdout: "
                     "file, index in the file, p_substructure (tab-separated).",
         epilog="Exit status: 0 all files classified, 1 some file was bad (the good ones are "
-               "still printed), 2 no usable network.")
+               "still printed), 2 no usable network or bad arguments.")
     parser.add_argument("files", nargs="+", metavar="FILE", help="FITS or .npy files")
     parser.add_argument("--model_dir", default=None,
                         help="lens-fit run folder (model.keras, optional calibration.json); "
@@ -123,7 +123,10 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     """Run lens-predict on `argv` (default sys.argv[1:]); returns the exit status."""
-    args = _parser().parse_args(argv)
+    parser = _parser()
+    args = parser.parse_args(argv)
+    if args.batch_size <= 0:
+        parser.error(f"--batch_size {args.batch_size} must be positive")
     try:
         run, description = runs.resolve_run(args.model_dir)
         temperature = None
