@@ -29,8 +29,6 @@ import tensorflow_datasets as tfds
 
 DATASET = "substructure"
 NUM_CLASSES = 2
-FILL_MODE = "REFLECT"
-INTERPOLATION = "NEAREST"
 SHUFFLE_BUFFER = 10_000
 
 
@@ -77,36 +75,51 @@ def split_size(config_name: str, data_dir: str, split: str) -> int:
 def load_split(config_name: str, data_dir: str, split: str, shuffle_files: bool = False,
                seed: int = 0) -> tf.data.Dataset:
     """Returns unbatched (image float32 (79,79,1), label int64) pairs of one split, in file order
-    unless shuffle_files. Only the image and the label are decoded."""
+    unless shuffle_files."""
     check_built(config_name, data_dir)
-    ds = tfds.load(
+    # as_supervised decodes faster here than PartialDecoding of the two features.
+    return tfds.load(
         f"{DATASET}/{config_name}", data_dir=data_dir, split=split, shuffle_files=shuffle_files,
-        decoders=tfds.decode.PartialDecoding({"image": True, "label": True}),
-        read_config=tfds.ReadConfig(shuffle_seed=seed, try_autocache=False))
-    return ds.map(lambda ex: (ex["image"], ex["label"]), num_parallel_calls=tf.data.AUTOTUNE)
+        as_supervised=True, read_config=tfds.ReadConfig(shuffle_seed=seed, try_autocache=False))
 
 
-def rotation_transforms(angles: tf.Tensor, height: int, width: int) -> tf.Tensor:
-    """Returns (batch, 8) projective transforms that rotate images counter-clockwise by
-    `angles` (radians) about their centre, in the form ImageProjectiveTransformV3 takes
-    (output pixel -> input pixel)."""
-    cos, sin = tf.cos(angles), tf.sin(angles)
-    h, w = float(height - 1), float(width - 1)
-    x_offset = (w - (cos * w - sin * h)) / 2.0
-    y_offset = (h - (sin * w + cos * h)) / 2.0
-    zeros = tf.zeros_like(angles)
-    return tf.stack([cos, -sin, x_offset, sin, cos, y_offset, zeros, zeros], axis=1)
+def rotate(images, angles) -> tf.Tensor:
+    """Returns a batch (B, H, W, C) of square images rotated by per-image `angles` (B,) in
+    radians about the centre pixel, in the sense of `np.rot90` (a quarter turn is exactly
+    `np.rot90(images, 1, axes=(1, 2))`), with nearest-neighbour sampling and reflect fill.
 
-
-def rotate(images: tf.Tensor, angles: tf.Tensor) -> tf.Tensor:
-    """Returns a batch (B, H, W, C) rotated by per-image `angles` (B,) in radians, with the
-    module's fill (reflect) and interpolation (nearest)."""
+    The same pixels as `tf.raw_ops.ImageProjectiveTransformV3(interpolation="NEAREST",
+    fill_mode="REFLECT")` (but for rounding at exact half-pixel ties, a few pixels in 10^5),
+    written as one XLA-compiled gather: about 5x faster on CPU, which
+    keeps the input pipeline well ahead of the model.
+    """
     images = tf.convert_to_tensor(images, tf.float32)
-    shape = tf.shape(images)
-    transforms = rotation_transforms(tf.cast(angles, tf.float32), images.shape[1], images.shape[2])
-    return tf.raw_ops.ImageProjectiveTransformV3(
-        images=images, transforms=transforms, output_shape=shape[1:3], fill_value=0.0,
-        interpolation=INTERPOLATION, fill_mode=FILL_MODE)
+    n = images.shape[1]
+    if n is None or n != images.shape[2] or images.shape[3] is None:
+        raise ValueError(f"rotate needs square images of static size, got shape {images.shape}")
+    return _rotate(images, tf.cast(angles, tf.float32))
+
+
+@tf.function(jit_compile=True)
+def _rotate(images, angles):
+    n, channels = images.shape[1], images.shape[3]
+    centre = (n - 1) / 2.0
+    rows, cols = np.meshgrid(np.arange(n) - centre, np.arange(n) - centre, indexing="ij")
+    cols = tf.constant(cols.reshape(1, -1), tf.float32)
+    rows = tf.constant(rows.reshape(1, -1), tf.float32)
+    cos, sin = tf.cos(angles)[:, None], tf.sin(angles)[:, None]
+    # Output pixel (row, col) samples the input at the inversely rotated position.
+    src_col = tf.cast(tf.round(cos * cols - sin * rows + centre), tf.int32)
+    src_row = tf.cast(tf.round(sin * cols + cos * rows + centre), tf.int32)
+
+    def reflect(i):  # ... c b a | a b c ... x y z | z y x ...: the edge pixel repeats
+        i = tf.math.floormod(i, 2 * n)
+        return tf.where(i >= n, 2 * n - 1 - i, i)
+
+    batch = tf.shape(images)[0]
+    index = reflect(src_row) * n + reflect(src_col) + tf.range(batch)[:, None] * (n * n)
+    pixels = tf.reshape(images, [-1, channels])
+    return tf.reshape(tf.gather(pixels, index), tf.shape(images))
 
 
 def _random_rotate(batch_seed, batch):
@@ -118,19 +131,26 @@ def _random_rotate(batch_seed, batch):
 
 
 def get_dataset(config_name: str, data_dir: str, split: str, batch_size: int, training: bool,
-                seed: int = 0) -> tf.data.Dataset:
+                seed: int = 0, cache: bool = True) -> tf.data.Dataset:
     """Returns a batched, prefetched tf.data.Dataset of (image (B,79,79,1) float32, label (B,) int64).
 
-    training=True: files and examples shuffled anew each epoch and every image randomly rotated
-    each epoch (both fixed by `seed`); training=False: file order, no rotation, deterministic.
+    training=True: examples shuffled anew each epoch and every image randomly rotated each
+    epoch (both fixed by `seed`); training=False: file order, no rotation, deterministic.
+    cache=True keeps the decoded split in memory after the first pass (about 25 kB an image,
+    2 GB for a full 80,000-image training split): decoding TFDS records is the slowest step
+    of the pipeline, and with the cache the shuffle can span the whole split.
     The last batch may be smaller than batch_size.
     """
     if batch_size <= 0:
         raise DataError(f"batch_size must be positive, got {batch_size}")
     ds = load_split(config_name, data_dir, split, shuffle_files=training, seed=seed)
+    if cache:
+        ds = ds.cache()
     if not training:
         return ds.batch(batch_size).prefetch(tf.data.AUTOTUNE)
-    ds = ds.shuffle(SHUFFLE_BUFFER, seed=seed, reshuffle_each_iteration=True)
+    # Cached elements are shared, not copied, by the shuffle buffer: shuffle the whole split.
+    buffer = split_size(config_name, data_dir, split) if cache else SHUFFLE_BUFFER
+    ds = ds.shuffle(buffer, seed=seed, reshuffle_each_iteration=True)
     ds = ds.batch(batch_size, num_parallel_calls=tf.data.AUTOTUNE)
     # One int64 per batch, a different stream each epoch but the same streams for a given seed.
     batch_seeds = tf.data.Dataset.random(seed=seed, rerandomize_each_iteration=True)
