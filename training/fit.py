@@ -89,6 +89,9 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--cpu_replicas", type=positive_int, default=None,
                    help="split the CPU into N logical devices and train on N replicas")
     p.add_argument("--seed", type=int, default=0, help="seeds weights, shuffling and rotations")
+    p.add_argument("--no_cache", action="store_true",
+                   help="do not keep the decoded splits in memory (about 2 GB for a full "
+                        "training split); slower epochs")
     p.add_argument("--num_log_images", type=non_negative_int, default=4,
                    help="input images written to TensorBoard at the start")
     return p
@@ -318,8 +321,11 @@ def train(args: argparse.Namespace, extra_callbacks=()) -> dict:
     weights = data.class_weights(args.config, args.data_dir, "train")
     print(f"global batch: {global_batch}; class weights: {weights}", flush=True)
     # Plain tf.data datasets: Keras distributes them itself (and maps class_weight onto them).
-    train_ds = data.get_dataset(args.config, args.data_dir, "train", global_batch, True, args.seed)
-    val_ds = data.get_dataset(args.config, args.data_dir, "validation", global_batch, False)
+    cache = not args.no_cache
+    train_ds = data.get_dataset(args.config, args.data_dir, "train", global_batch, True, args.seed,
+                                cache=cache)
+    val_ds = data.get_dataset(args.config, args.data_dir, "validation", global_batch, False,
+                              cache=cache)
     samples = {}
     if args.num_log_images:
         samples = {"train_rotated": next(iter(train_ds))[0][:args.num_log_images].numpy(),
