@@ -9,6 +9,7 @@ import sys
 import keras
 import numpy as np
 import pytest
+import tensorflow as tf
 import tensorflow_datasets as tfds
 
 from training import data, fit
@@ -53,6 +54,20 @@ def test_quarter_turn_is_rot90_and_zero_turn_is_identity():
     quarter = data.rotate(images, np.full(3, math.pi / 2, np.float32)).numpy()
     np.testing.assert_array_equal(quarter, np.rot90(images, 1, axes=(1, 2)))
     np.testing.assert_array_equal(data.rotate(images, np.zeros(3)).numpy(), images)
+
+
+def test_rotation_matches_tensorflows_nearest_reflect_transform():
+    rng = np.random.default_rng(2)
+    images = rng.normal(size=(16, 79, 79, 1)).astype("float32")
+    angles = rng.uniform(0, 2 * math.pi, 16).astype("float32")
+    cos, sin, c = np.cos(angles), np.sin(angles), 39.0
+    transforms = np.stack([cos, -sin, c - c * cos + c * sin, sin, cos, c - c * sin - c * cos,
+                           0 * cos, 0 * cos], axis=1)
+    reference = tf.raw_ops.ImageProjectiveTransformV3(
+        images=images, transforms=transforms, output_shape=[79, 79], fill_value=0.0,
+        interpolation="NEAREST", fill_mode="REFLECT").numpy()
+    # Equal but for rounding at exact half-pixel ties.
+    assert np.mean(data.rotate(images, angles).numpy() != reference) < 1e-4
 
 
 def test_rotation_keeps_pixel_values_and_fills_corners_by_reflection():
