@@ -165,10 +165,8 @@ def main(argv=None) -> int:
             return EXIT_NO_NETWORK
         p = predict_probabilities(model, np.concatenate([s for _, s in stacks]), temperature,
                                   args.batch_size)
-        counts = [len(s) for _, s in stacks]
-        offsets = np.cumsum([0] + counts)
-        rows = [(name, i, float(p[offsets[k] + i]))
-                for k, (name, _) in enumerate(stacks) for i in range(counts[k])]
+        p = iter(p)  # in the order of the concatenation: file by file, image by image
+        rows = [(name, i, float(next(p))) for name, stack in stacks for i in range(len(stack))]
     for name, index, prob in rows:
         print(f"{name}\t{index}\t{prob:.6f}")
     if args.out:
