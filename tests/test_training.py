@@ -3,8 +3,10 @@ import csv
 import json
 import math
 import os
+import signal
 import subprocess
 import sys
+import time
 
 import keras
 import numpy as np
@@ -141,20 +143,42 @@ def fit_argv(data_dir, out, *extra):
             "--num_log_images", "2", *extra]
 
 
-def test_fit_on_two_cpu_replicas_lowers_training_loss(data_dir, tmp_path):
+def lens_fit(argv, **kwargs):
+    return [sys.executable, "-m", "training.fit", *argv], dict(
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kwargs)
+
+
+def test_fit_on_two_cpu_replicas_lowers_loss_and_survives_kill_9(data_dir, tmp_path):
     out = tmp_path / "run"
-    argv = fit_argv(data_dir, out, "--epochs", "2", "--fine_tune_epochs", "1", "--cpu_replicas", "2")
-    proc = subprocess.run([sys.executable, "-m", "training.fit", *argv],
-                          capture_output=True, text=True, timeout=300)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    assert "replicas: 2" in proc.stdout
-    assert "global batch: 8" in proc.stdout
+    argv = fit_argv(data_dir, out, "--epochs", "4", "--fine_tune_epochs", "1", "--cpu_replicas", "2")
+    cmd, kwargs = lens_fit(argv)
+    proc = subprocess.Popen(cmd, **kwargs)
+    backup = out / "backup" / "training_metadata.json"
+    try:  # kill -9 as soon as the first epoch is backed up
+        while proc.poll() is None:
+            if backup.exists() and backup.read_text().strip():
+                if json.loads(backup.read_text())["epoch"] >= 1:
+                    os.kill(proc.pid, signal.SIGKILL)
+                    break
+            time.sleep(0.02)
+        first_out, first_err = proc.communicate(timeout=300)
+    finally:
+        proc.kill()
+    assert proc.returncode == -signal.SIGKILL, first_err[-3000:]
+    assert "replicas: 2" in first_out
+    done = json.loads(backup.read_text())["epoch"]
+    assert 1 <= done < 5
+
+    again = subprocess.run(cmd, **kwargs, timeout=300)
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert "replicas: 2" in again.stdout and "global batch: 8" in again.stdout
+    assert f"resuming at epoch {done} of 5" in again.stdout
     rows = read_rows(out / "metrics.csv")
-    assert [int(r["epoch"]) for r in rows] == [0, 1, 2]
+    assert [int(r["epoch"]) for r in rows] == [0, 1, 2, 3, 4]  # each epoch exactly once
     losses = [float(r["loss"]) for r in rows]
     assert losses[-1] < losses[0]
     lrs = [float(r["learning_rate"]) for r in rows]
-    np.testing.assert_allclose(lrs, [1e-3, 1e-3, 1e-4], rtol=1e-5)
+    np.testing.assert_allclose(lrs, [1e-3] * 4 + [1e-4], rtol=1e-5)
     run = json.loads((out / "run.json").read_text())
     assert run["status"] == "finished" and run["replicas"] == 2
     assert not (out / "backup").exists()  # removed once training finished
