@@ -41,7 +41,8 @@ def _rngs(config: VariantConfig, seed: int):
 def subhalo_lens_params(config: VariantConfig, mass, x, y) -> dict:
     """Renderer inputs of a subhalo catalog (M_sun, arcsec): x, y, Rs, alpha_Rs (arcsec)."""
     rs, alpha_rs = cosmology.nfw_angles(mass, config.concentration, config.z_lens, config.z_source)
-    return {"x": np.asarray(x, np.float64), "y": np.asarray(y, np.float64), "Rs": rs, "alpha_Rs": alpha_rs}
+    return {"x": np.asarray(x, np.float64), "y": np.asarray(y, np.float64), "Rs": rs, "alpha_Rs": alpha_rs,
+            "mass": np.asarray(mass, np.float64)}
 
 
 def generate_from_seed(config: VariantConfig, seed: int) -> dict:
@@ -76,8 +77,8 @@ def generate_from_seed(config: VariantConfig, seed: int) -> dict:
             x, y = x.astype(np.float32).astype(np.float64), y.astype(np.float32).astype(np.float64)
             subs = subhalo_lens_params(config, masses, x, y)
             lens["kappa_sheet"] = float(np.float32(-sheet.mean_subhalo_convergence(subs, config.fov)))
-            theta_sub = sheet.effective_einstein_radius(lens, subs)
-            if abs(theta_sub - theta_twin) <= config.pixel_scale:
+            theta_sub = sheet.einstein_radius_near(lens, subs, theta_twin, config.pixel_scale)
+            if np.isfinite(theta_sub):
                 lens["theta_E_eff"] = theta_sub
                 break
             rejected["einstein_radius"] += 1

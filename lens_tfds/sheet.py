@@ -16,7 +16,7 @@ from lens_tfds import render
 
 _EDGE_SEGMENTS = 64  # composite Gauss-Legendre along each edge of the field of view
 _EDGE_ORDER = 8
-_RING_POINTS = 720
+_RING_POINTS = 360
 
 
 @functools.lru_cache(maxsize=None)
@@ -61,9 +61,22 @@ def mean_enclosed_convergence(radius, lens: dict, subhalos: dict | None):
 
 
 def effective_einstein_radius(lens: dict, subhalos: dict | None, bracket=(0.2, 2.5)) -> float:
-    """Radius (arcsec) about the lens centre where the mean enclosed convergence falls to 1."""
+    """Radius (arcsec) about the lens centre where the mean enclosed convergence falls to 1;
+    NaN if it does not fall to 1 inside `bracket`."""
     f = lambda r: mean_enclosed_convergence(r, lens, subhalos)[0] - 1.0  # noqa: E731
     lo, hi = bracket
+    if f(lo) < 0 or f(hi) > 0:
+        return float("nan")
+    return float(optimize.brentq(f, lo, hi, xtol=1e-6))
+
+
+def einstein_radius_near(lens: dict, subhalos: dict | None, guess: float, tolerance: float) -> float:
+    """The effective Einstein radius if it lies within `tolerance` of `guess` (arcsec), else NaN.
+
+    Two evaluations decide; the root is then found inside that narrow bracket.
+    """
+    f = lambda r: mean_enclosed_convergence(r, lens, subhalos)[0] - 1.0  # noqa: E731
+    lo, hi = guess - tolerance, guess + tolerance
     if f(lo) < 0 or f(hi) > 0:
         return float("nan")
     return float(optimize.brentq(f, lo, hi, xtol=1e-6))

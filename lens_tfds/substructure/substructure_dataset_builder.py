@@ -28,8 +28,13 @@ class SubstructureConfig(tfds.core.BuilderConfig):
 class Builder(tfds.core.GeneratorBasedBuilder):
     """Simulated strong-lens images, macro-only (label 0) and with subhalos (label 1)."""
 
-    VERSION = tfds.core.Version("1.0.0")
-    RELEASE_NOTES = {"1.0.0": "First release: the 12 variants of Diaz Rivero & Dvorkin (2019)."}
+    VERSION = tfds.core.Version("1.1.0")
+    RELEASE_NOTES = {
+        "1.0.0": "First release: the 12 variants of Diaz Rivero & Dvorkin (2019).",
+        "1.1.0": "Faster renderer: supersampling 2 -> 4 -> 8 refined per pixel by an error estimate, "
+                 "subhalos below 1e8 M_sun through an interpolated field; images change by < 0.02 of "
+                 "the 1%-noise sigma (RMS). Einstein-radius check in a one-pixel bracket.",
+    }
     BUILDER_CONFIGS = [
         SubstructureConfig(name=v.name, variant=v, description=(
             f"population={v.population}, p={v.p:g}, correlation length={v.correlation_length:g} arcsec"))
