@@ -335,6 +335,7 @@ def train(args: argparse.Namespace, extra_callbacks=()) -> dict:
         model = compile_model(args.model, args.learning_rate)
     callbacks = make_callbacks(args, args.out, resume_epoch, history, samples)
     model.fit(train_ds, validation_data=val_ds, epochs=total_epochs, class_weight=weights,
+              shuffle=False,  # the dataset shuffles itself
               callbacks=callbacks + list(extra_callbacks))
 
     state.update(status="finished", replicas=replicas, global_batch=global_batch,
