@@ -14,9 +14,9 @@ from scipy import optimize
 
 from lens_tfds import render
 
-_EDGE_SEGMENTS = 64  # composite Gauss-Legendre along each edge of the field of view
+_EDGE_SEGMENTS = 16  # composite Gauss-Legendre along each edge of the field of view
 _EDGE_ORDER = 8
-_RING_POINTS = 360
+_RING_POINTS = 256
 
 
 @functools.lru_cache(maxsize=None)
@@ -79,4 +79,4 @@ def einstein_radius_near(lens: dict, subhalos: dict | None, guess: float, tolera
     lo, hi = guess - tolerance, guess + tolerance
     if f(lo) < 0 or f(hi) > 0:
         return float("nan")
-    return float(optimize.brentq(f, lo, hi, xtol=1e-6))
+    return float(optimize.brentq(f, lo, hi, xtol=1e-5))  # the function is nearly linear here
