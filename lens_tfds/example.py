@@ -8,6 +8,7 @@ from __future__ import annotations
 import zlib
 
 import numpy as np
+import threadpoolctl
 
 from lens_tfds import cosmology, macro, noise, placement, population, render, sheet, source
 from lens_tfds.config import CONFIGS, VariantConfig, get_config
@@ -129,9 +130,18 @@ def generate_example(config_name: str, split: str, index: int) -> dict:
     return generate_from_seed(get_config(config_name), example_seed(split, index))
 
 
+_SINGLE_THREADED = []
+
+
 def keyed_example(index: int, config: VariantConfig, split: str) -> tuple[int, dict]:
     """(index, example): what the builder writes. It lives here, not in the builder module,
-    because Beam pickles it by module name and `tfds build` imports the builder under another."""
+    because Beam pickles it by module name and `tfds build` imports the builder under another.
+
+    Build processes run BLAS on one thread: the renderer's matrices are small, and the spinning
+    threads of two workers on two cores made each worker 4x slower (measured).
+    """
+    if not _SINGLE_THREADED:
+        _SINGLE_THREADED.append(threadpoolctl.threadpool_limits(limits=1, user_api="blas"))
     return index, generate_from_seed(config, example_seed(split, index))
 
 

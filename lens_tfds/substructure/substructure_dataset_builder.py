@@ -80,6 +80,8 @@ class Builder(tfds.core.GeneratorBasedBuilder):
         if getattr(self, "_use_beam", False):
             beam = tfds.core.lazy_imports.apache_beam
             n = min(num_examples, self._max_examples or num_examples)
+            # Reshuffle splits the indices into bundles, so that every worker gets a share.
             return (f"Indices {split}" >> beam.Create(range(n))
+                    | f"Spread {split}" >> beam.Reshuffle()
                     | f"Simulate {split}" >> beam.Map(example_lib.keyed_example, config=variant, split=split))
         return (example_lib.keyed_example(i, variant, split) for i in range(num_examples))
