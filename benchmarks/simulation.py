@@ -1,0 +1,149 @@
+"""Simulation benchmark: the project's path against the plain lenstronomy path, in one run.
+
+    python benchmarks/simulation.py [--n 20] [--scaling 200]
+
+Per population it prints the cost of one example as the builder makes it
+(`lens_tfds.generate_example`, one process) and of rendering the same truth through the plain
+lenstronomy path at supersampling 2 (one NFW entry per subhalo, PSF on the pixel grid), the
+speed-up, and the error of each against the converged render (lenstronomy at supersampling 8,
+PSF on the fine grid) in units of the image's 1%-noise sigma (RMS over the image). Then the
+Beam build throughput with 1 and 2 worker processes, the peak memory of a worker, and the
+separable against the dense Cholesky sampler of the correlated noise.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import resource
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+import lens_tfds
+from lens_tfds import noise
+from lens_tfds.config import CONFIGS
+
+POPULATIONS = ("single_p01", "nsub_p01", "fsub_p01", "anywhere_p01")
+
+
+def sigma_1pct(example) -> float:
+    return float(example["noise"]["sigma"]) / float(example["noise"]["p"]) * 0.01
+
+
+def compare(config_name: str, n: int) -> dict:
+    ours, plain, err_ours, err_plain = [], [], [], []
+    for i in range(n):
+        t0 = time.perf_counter()
+        ex = lens_tfds.generate_example(config_name, "train", i)
+        ours.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        coarse = lens_tfds.render_reference(ex, supersampling_factor=2, supersampling_convolution=False)
+        plain.append(time.perf_counter() - t0)
+        converged = lens_tfds.render_reference(ex)
+        s = sigma_1pct(ex)
+        err_ours.append(np.sqrt(np.mean((lens_tfds.render_noiseless(ex) - converged) ** 2)) / s)
+        err_plain.append(np.sqrt(np.mean((coarse - converged) ** 2)) / s)
+    return dict(ours=np.array(ours), plain=np.array(plain), err_ours=np.array(err_ours), err_plain=np.array(err_plain))
+
+
+def beam_seconds(config_name: str, n: int, workers: int) -> float:
+    """Wall time (s) of `tfds build` through Beam with `workers` processes, n examples per split."""
+    d = tempfile.mkdtemp()
+    try:
+        cmd = ["tfds", "build", "lens_tfds/substructure", "--config", config_name, "--data_dir", d,
+               f"--max_examples_per_split={n}",
+               "--beam_pipeline_options=runner=FnApiRunner,direct_running_mode=multi_processing,"
+               f"direct_num_workers={workers}"]
+        t0 = time.perf_counter()
+        subprocess.run(cmd, check=True, capture_output=True, cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+        return time.perf_counter() - t0
+    finally:
+        shutil.rmtree(d, ignore_errors=True)
+
+
+def beam_throughput(config_name: str, n: int, workers: int) -> float:
+    """Marginal images per second of a Beam build: the extra images of a build of n examples per
+    split over one of n / 4, divided by the extra time, so that start-up does not count."""
+    small, large = max(n // 4, 1), n
+    extra = beam_seconds(config_name, large, workers) - beam_seconds(config_name, small, workers)
+    return 3 * (large - small) / extra
+
+
+_SPIN = "import time\nt = time.perf_counter()\ns = 0\nfor i in range(10_000_000): s += i * i\nprint(time.perf_counter() - t)"
+
+
+def cpu_scaling() -> float:
+    """Throughput of two pure-Python processes at once over one: what the cores allow."""
+    one = float(subprocess.run([sys.executable, "-c", _SPIN], capture_output=True, text=True).stdout)
+    procs = [subprocess.Popen([sys.executable, "-c", _SPIN], stdout=subprocess.PIPE, text=True) for _ in range(2)]
+    two = max(float(p.communicate()[0]) for p in procs)
+    return 2 * one / two
+
+
+def worker_peak_memory(config_name: str, n: int) -> float:
+    """Peak resident memory (MiB) of a fresh process that makes n examples of the config."""
+    code = ("import resource, lens_tfds\n"
+            f"[lens_tfds.generate_example({config_name!r}, 'train', i) for i in range({n})]\n"
+            "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)")
+    out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True).stdout
+    return int(out.split()[-1]) / 1024
+
+
+def correlated_noise_speed() -> tuple[float, float, float]:
+    """(dense set-up s, dense ms per sample, separable ms per sample) at L = 0.1"."""
+    cfg = CONFIGS["single_p10_l010"]
+    n, d, L = cfg.num_pixels, cfg.pixel_scale, cfg.correlation_length
+    g = d * np.arange(n)
+    x, y = np.meshgrid(g, g)
+    pts = np.stack([y.ravel(), x.ravel()], 1)
+    t0 = time.perf_counter()
+    k = np.exp(-((pts[:, None, :] - pts[None, :, :]) ** 2).sum(-1) / (2 * L**2))
+    chol = np.linalg.cholesky(k + noise.JITTER * np.eye(n * n))
+    setup = time.perf_counter() - t0
+    rng = np.random.default_rng(0)
+    t0 = time.perf_counter()
+    for _ in range(20):
+        chol @ rng.standard_normal(n * n)
+    dense = (time.perf_counter() - t0) / 20
+    noise.kernel_cholesky(n, d, L)
+    t0 = time.perf_counter()
+    for _ in range(200):
+        noise.gaussian(rng, (n, n), 1.0, L, d)
+    separable = (time.perf_counter() - t0) / 200
+    return setup, dense * 1e3, separable * 1e3
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--n", type=int, default=20, help="examples per population for cost and error")
+    parser.add_argument("--scaling", type=int, default=100, help="examples per split for the Beam scaling run")
+    parser.add_argument("--scaling_config", default="nsub_p01")
+    args = parser.parse_args(argv)
+    print(f"machine: {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}")
+    lens_tfds.generate_example("nsub_p01", "train", 1)  # compile the kernels first
+    print(f"{'config':14s} {'ours ms':>8s} {'plain ss2 ms':>12s} {'speed-up':>8s} "
+          f"{'err ours':>9s} {'err plain':>9s}   (per image, mean; errors in 1%-noise sigma, mean [max])")
+    for name in POPULATIONS:
+        r = compare(name, args.n)
+        print(f"{name:14s} {r['ours'].mean() * 1e3:8.1f} {r['plain'].mean() * 1e3:12.1f} "
+              f"{r['plain'].sum() / r['ours'].sum():8.1f} {r['err_ours'].mean():5.3f} [{r['err_ours'].max():.3f}] "
+              f"{r['err_plain'].mean():5.2f} [{r['err_plain'].max():.2f}]", flush=True)
+    one = beam_throughput(args.scaling_config, args.scaling, 1)
+    two = beam_throughput(args.scaling_config, args.scaling, 2)
+    print(f"Beam build of {args.scaling_config} (marginal, start-up excluded): 1 worker {one:.1f} img/s, "
+          f"2 workers {two:.1f} img/s ({two / one:.2f}x; two plain CPU-bound processes here: "
+          f"{cpu_scaling():.2f}x); 100,000 images at 2 workers: {100_000 / two / 60:.0f} min")
+    print(f"peak memory of one worker making 40 fsub_p01 examples: {worker_peak_memory('fsub_p01', 40):.0f} MiB")
+    setup, dense, separable = correlated_noise_speed()
+    print(f"correlated noise: dense 6241 x 6241 Cholesky {setup:.1f} s set-up and {dense:.1f} ms a sample; "
+          f"separable {separable:.2f} ms a sample ({dense / separable:.0f}x per sample)")
+    print(f"(this process's peak memory: {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MiB)")
+
+
+if __name__ == "__main__":
+    main()
