@@ -31,6 +31,7 @@ import numpy as np
 from scipy import stats
 
 from training import calibration, runs
+from training.fit import positive_int
 
 MASS_EDGES = (1e8, 5e8, 1e9, 5e9, 1e10, 5e10, 1e11)  # M_sun, the paper's Fig. 4 bins
 DELTA_CHI2_EDGES = (0.0, 1.0, 4.0, 9.0, 25.0, 100.0, 400.0, math.inf)
@@ -404,7 +405,7 @@ def _parser() -> argparse.ArgumentParser:
                         help="output folder (default eval/<config>); with --compare, the PNG file")
     parser.add_argument("--threshold", type=float, default=THRESHOLD,
                         help="decision threshold on p_substructure (default 0.5, as the paper)")
-    parser.add_argument("--batch_size", type=int, default=256)
+    parser.add_argument("--batch_size", type=positive_int, default=256)
     parser.add_argument("--refit_calibration", action="store_true",
                         help="fit the temperature again even if RUN/calibration.json exists")
     parser.add_argument("--compare", nargs="+", metavar="METRICS_JSON", default=None,
@@ -418,8 +419,6 @@ def main(argv=None) -> int:
     """Run lens-evaluate on `argv` (default sys.argv[1:]); returns the exit status."""
     parser = _parser()
     args = parser.parse_args(argv)
-    if args.batch_size <= 0:
-        parser.error(f"--batch_size {args.batch_size} must be positive")
     try:
         if args.compare:
             if not args.out:

@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from training import calibration, runs
+from training.fit import positive_int
 
 IMAGE_SHAPE = (79, 79)
 FITS_SUFFIXES = (".fits", ".fit", ".fts", ".fits.gz", ".fit.gz", ".fts.gz")
@@ -117,7 +118,7 @@ def _parser() -> argparse.ArgumentParser:
                         help="also write a CSV with columns file, index, p_substructure")
     parser.add_argument("--no_calibration", action="store_true",
                         help="ignore RUN/calibration.json and print the raw softmax probability")
-    parser.add_argument("--batch_size", type=int, default=256)
+    parser.add_argument("--batch_size", type=positive_int, default=256)
     return parser
 
 
@@ -125,8 +126,6 @@ def main(argv=None) -> int:
     """Run lens-predict on `argv` (default sys.argv[1:]); returns the exit status."""
     parser = _parser()
     args = parser.parse_args(argv)
-    if args.batch_size <= 0:
-        parser.error(f"--batch_size {args.batch_size} must be positive")
     try:
         run, description = runs.resolve_run(args.model_dir)
         temperature = None
