@@ -4,8 +4,8 @@
 #   bash scripts/main_job.sh [WORK_DIR] [EXAMPLES_PER_SPLIT] [EPOCHS]
 set -euo pipefail
 work=${1:-lens_demo}
-n=${2:-400}
-epochs=${3:-3}
+n=${2:-1500}
+epochs=${3:-10}
 cd "$(dirname "$0")/.."
 mkdir -p "$work"
 echo "== building nsub_p01 ($n examples per split) into $work/data"
