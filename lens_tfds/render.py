@@ -5,13 +5,15 @@ pixel [i, j] has its centre at (x0 + j * dpix, y0 + i * dpix) with x0 = y0 = -(n
 Images are in counts/s per pixel: lenstronomy's surface brightness (counts/s/arcsec^2) times the
 pixel area.
 
-The fast path (`render`) makes the same physics as lenstronomy's `ImageModel` with the PSF on
-the supersampled grid, but
-- sums the NFW deflections of all subhalos in one compiled loop (`nfw_deflection`, checked
-  against lenstronomy's `NFW`), instead of one Python-level profile call per subhalo;
-- supersamples adaptively: every pixel at `low` x `low` rays, and the pixels that carry light
-  (above `threshold` of the brightest, grown by `grow` pixels) at `high` x `high` rays;
-- applies the PSF and the pixel integration as one separable linear map on the fine grid.
+The fast path (`render`) makes the same physics as lenstronomy's `ImageModel` at supersampling
+8 with the PSF on the supersampled grid (the converged render), but
+- supersamples adaptively: every pixel at 2 x 2 rays, then 4 x 4 and 8 x 8 only where an error
+  estimate asks for it (`Numerics`);
+- sums the NFW deflections of the heavy subhalos in one compiled loop (`nfw_deflection`, checked
+  against lenstronomy's `NFW`) and interpolates the field of the light ones from pixel centres;
+- shares the SIE deflections of the rays between an example's macro-only twin and its image;
+- applies the PSF and the pixel mean as a linear map: the first level through one separable
+  matrix product, each refined pixel through a small local block.
 """
 from __future__ import annotations
 
@@ -243,7 +245,8 @@ class _Scene:
         c, off = self.grid.centres[pixels], self.grid.offsets[s]
         return c[:, None, 0] + off[None, :, 0], c[:, None, 1] + off[None, :, 1]
 
-    def sie(self, s: int, pixels: np.ndarray, x, y):
+    def sie(self, s: int, pixels: np.ndarray):
+        """SIE deflections (arcsec) on the rays of `pixels` at level s, computed once each."""
         n2 = self.grid.n ** 2
         if s not in self._sie:
             self._sie[s] = (np.empty((n2, s * s)), np.empty((n2, s * s)), np.zeros(n2, bool))
@@ -319,7 +322,7 @@ def render(config: VariantConfig, lens: dict, subhalos: dict | None, source: dic
 
     def brightness(s, pixels):
         x, y = scene.rays(s, pixels)
-        ax, ay = scene.sie(s, pixels, x, y)
+        ax, ay = scene.sie(s, pixels)
         ax, ay = ax + kappa * (x - cx), ay + kappa * (y - cy)
         if heavy is not None:
             hx, hy = nfw_deflection(x, y, heavy["x"], heavy["y"], heavy["Rs"], heavy["alpha_Rs"])
