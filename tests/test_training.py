@@ -227,6 +227,23 @@ def test_resume_after_interruption_logs_each_epoch_once(data_dir, tmp_path, caps
     assert json.loads((out / "run.json").read_text())["status"] == "finished"
 
 
+def test_logged_validation_metrics_cover_the_whole_validation_split(data_dir, tmp_path):
+    """The per-epoch val_loss is the loss of the saved model on every validation image (logging
+    input images first once truncated the cached validation set to the few it had read; seen on
+    an 8,000-image split, not reproduced at this size, so this guards the outcome)."""
+    out = tmp_path / "run"
+    argv = fit_argv(data_dir, out, "--epochs", "1", "--fine_tune_epochs", "0")
+    argv[argv.index("--batch_size") + 1] = "2"
+    assert fit.main(argv) == 0
+    row = read_rows(out / "metrics.csv")[0]
+    import models  # noqa: F401  registers the custom layers
+    model = keras.models.load_model(out / "model.keras")
+    val = data.get_dataset(CONFIG, data_dir, "validation", 2, False, cache=False)
+    loss, accuracy = model.evaluate(val, verbose=0)
+    assert float(row["val_loss"]) == pytest.approx(loss, rel=1e-5)
+    assert float(row["val_accuracy"]) == pytest.approx(accuracy, abs=1e-6)
+
+
 # ------------------------------------------------------------------ bad input
 
 def run_main_expecting_error(argv, capsys):

@@ -328,8 +328,13 @@ def train(args: argparse.Namespace, extra_callbacks=()) -> dict:
                               cache=cache)
     samples = {}
     if args.num_log_images:
-        samples = {"train_rotated": next(iter(train_ds))[0][:args.num_log_images].numpy(),
-                   "validation": next(iter(val_ds))[0][:args.num_log_images].numpy()}
+        # From uncached twins of the pipelines: a partial read of a cached dataset here left the
+        # validation cache holding only the images read, and every epoch was then validated on
+        # those few (measured: 69 of 8,000).
+        k = args.num_log_images
+        pick = lambda split, training: next(iter(data.get_dataset(  # noqa: E731
+            args.config, args.data_dir, split, k, training, args.seed, cache=False)))[0].numpy()
+        samples = {"train_rotated": pick("train", True), "validation": pick("validation", False)}
 
     with strategy.scope():
         model = compile_model(args.model, args.learning_rate)
