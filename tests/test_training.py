@@ -150,7 +150,8 @@ def lens_fit(argv, **kwargs):
 
 def test_fit_on_two_cpu_replicas_lowers_loss_and_survives_kill_9(data_dir, tmp_path):
     out = tmp_path / "run"
-    argv = fit_argv(data_dir, out, "--epochs", "4", "--fine_tune_epochs", "1", "--cpu_replicas", "2")
+    argv = fit_argv(data_dir, out, "--epochs", "24", "--fine_tune_epochs", "1", "--cpu_replicas", "2")
+    argv[argv.index("--batch_size") + 1] = "8"  # the whole split in one step: the loss falls steadily
     cmd, kwargs = lens_fit(argv)
     proc = subprocess.Popen(cmd, **kwargs)
     backup = out / "backup" / "training_metadata.json"
@@ -167,18 +168,19 @@ def test_fit_on_two_cpu_replicas_lowers_loss_and_survives_kill_9(data_dir, tmp_p
     assert proc.returncode == -signal.SIGKILL, first_err[-3000:]
     assert "replicas: 2" in first_out
     done = json.loads(backup.read_text())["epoch"]
-    assert 1 <= done < 5
+    assert 1 <= done < 25
 
     again = subprocess.run(cmd, **kwargs, timeout=300)
     assert again.returncode == 0, again.stderr[-3000:]
-    assert "replicas: 2" in again.stdout and "global batch: 8" in again.stdout
-    assert f"resuming at epoch {done} of 5" in again.stdout
+    assert "replicas: 2" in again.stdout and "global batch: 16" in again.stdout
+    assert f"resuming at epoch {done} of 25" in again.stdout
     rows = read_rows(out / "metrics.csv")
-    assert [int(r["epoch"]) for r in rows] == [0, 1, 2, 3, 4]  # each epoch exactly once
+    assert [int(r["epoch"]) for r in rows] == list(range(25))  # each epoch exactly once
     losses = [float(r["loss"]) for r in rows]
-    assert losses[-1] < losses[0]
+    # Rotated 16-image epochs are noisy one by one: compare the first and the last five.
+    assert np.mean(losses[-5:]) < np.mean(losses[:5]), losses
     lrs = [float(r["learning_rate"]) for r in rows]
-    np.testing.assert_allclose(lrs, [1e-3] * 4 + [1e-4], rtol=1e-5)
+    np.testing.assert_allclose(lrs, [1e-3] * 24 + [1e-4], rtol=1e-5)
     run = json.loads((out / "run.json").read_text())
     assert run["status"] == "finished" and run["replicas"] == 2
     assert not (out / "backup").exists()  # removed once training finished
