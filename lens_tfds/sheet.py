@@ -60,23 +60,21 @@ def mean_enclosed_convergence(radius, lens: dict, subhalos: dict | None):
     return (ax * cos + ay * sin).mean(axis=1) / radius
 
 
-def effective_einstein_radius(lens: dict, subhalos: dict | None, bracket=(0.2, 2.5)) -> float:
+def effective_einstein_radius(lens: dict, subhalos: dict | None, bracket=(0.2, 2.5),
+                              xtol: float = 1e-6) -> float:
     """Radius (arcsec) about the lens centre where the mean enclosed convergence falls to 1;
     NaN if it does not fall to 1 inside `bracket`."""
     f = lambda r: mean_enclosed_convergence(r, lens, subhalos)[0] - 1.0  # noqa: E731
     lo, hi = bracket
     if f(lo) < 0 or f(hi) > 0:
         return float("nan")
-    return float(optimize.brentq(f, lo, hi, xtol=1e-6))
+    return float(optimize.brentq(f, lo, hi, xtol=xtol))
 
 
 def einstein_radius_near(lens: dict, subhalos: dict | None, guess: float, tolerance: float) -> float:
     """The effective Einstein radius if it lies within `tolerance` of `guess` (arcsec), else NaN.
 
-    Two evaluations decide; the root is then found inside that narrow bracket.
+    Two evaluations decide; the root is then found inside that narrow bracket, where the
+    function is nearly linear, so a looser xtol suffices.
     """
-    f = lambda r: mean_enclosed_convergence(r, lens, subhalos)[0] - 1.0  # noqa: E731
-    lo, hi = guess - tolerance, guess + tolerance
-    if f(lo) < 0 or f(hi) > 0:
-        return float("nan")
-    return float(optimize.brentq(f, lo, hi, xtol=1e-5))  # the function is nearly linear here
+    return effective_einstein_radius(lens, subhalos, (guess - tolerance, guess + tolerance), xtol=1e-5)
