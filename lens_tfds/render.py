@@ -20,7 +20,6 @@ from __future__ import annotations
 import dataclasses
 import functools
 
-import numba
 import numpy as np
 from lenstronomy.Data.imaging_data import ImageData
 from lenstronomy.Data.psf import PSF
@@ -30,6 +29,7 @@ from lenstronomy.LightModel.light_model import LightModel
 from lenstronomy.Util import kernel_util, util
 from scipy import ndimage
 
+from lens_tfds import raytrace
 from lens_tfds.config import VariantConfig
 
 PSF_TRUNCATION = 5.0  # in PSF sigmas, lenstronomy's default
@@ -45,15 +45,17 @@ class Numerics:
         change). The PSF acts on the grid of the last level.
     light_mass: subhalos below this mass (M_sun), except the most massive, deflect through a
         field computed at pixel centres near the arcs and interpolated (Catmull-Rom) to the rays.
+    field_step: spacing of the light field's nodes, in pixels.
     region_threshold: the light field is kept where the macro-only image exceeds this fraction of
         its maximum, grown by `region_grow` pixels; elsewhere there is no light to deflect.
     """
 
-    levels: tuple[int, ...] = (2, 4, 8)
+    levels: tuple[int, ...] = (1, 2, 4, 8)
     tolerance: float = 2e-4
     light_mass: float = 1e8
     region_threshold: float = 1e-3
     region_grow: int = 2
+    field_step: int = 2
 
     def __post_init__(self):
         if any(b % a for a, b in zip(self.levels, self.levels[1:])) or self.levels[0] < 1:
@@ -65,27 +67,7 @@ DEFAULT_NUMERICS = Numerics()
 
 # --------------------------------------------------------------------------- deflections
 
-_LN_HALF = np.log(0.5)
-
-
-@numba.njit(cache=True)
-def _nfw_sum(x, y, cx, cy, rs, norm, ax, ay):
-    for j in range(cx.shape[0]):
-        for i in range(x.shape[0]):
-            dx = x[i] - cx[j]
-            dy = y[i] - cy[j]
-            r = max(np.sqrt(dx * dx + dy * dy), 1e-8)
-            u = max(r / rs[j], 1e-6)
-            if u < 1.0:
-                w = np.sqrt(1.0 - u * u)  # arccosh(1/u) = log((1 + w) / u)
-                g = np.log(u / 2.0) + np.log((1.0 + w) / u) / w
-            elif u > 1.0:
-                g = np.log(u / 2.0) + np.arccos(1.0 / u) / np.sqrt(u * u - 1.0)
-            else:
-                g = 1.0 + np.log(0.5)
-            f = norm[j] * g / (u * u)
-            ax[i] += f * dx
-            ay[i] += f * dy
+_NO_HALOS = np.zeros((0, 4))
 
 
 def nfw_deflection(x, y, center_x, center_y, Rs, alpha_Rs):
@@ -95,55 +77,36 @@ def nfw_deflection(x, y, center_x, center_y, Rs, alpha_Rs):
     halos. Returns (alpha_x, alpha_y), arrays shaped like x.
     """
     x = np.asarray(x, dtype=np.float64)
-    shape = x.shape
     xf = np.ascontiguousarray(x.ravel())
     yf = np.ascontiguousarray(np.asarray(y, dtype=np.float64).ravel())
-    rs = np.maximum(np.asarray(Rs, dtype=np.float64).ravel(), 1e-7)
-    # 4 rho0 Rs in lenstronomy's parametrisation: the deflection is norm * g(u) / u^2 * (dx, dy).
-    norm = np.asarray(alpha_Rs, dtype=np.float64).ravel() / (rs * (1.0 + _LN_HALF))
-    ax = np.zeros_like(xf)
-    ay = np.zeros_like(xf)
-    _nfw_sum(xf, yf, np.asarray(center_x, np.float64).ravel(), np.asarray(center_y, np.float64).ravel(),
-             rs, norm, ax, ay)
-    return ax.reshape(shape), ay.reshape(shape)
+    ax, ay = np.zeros_like(xf), np.zeros_like(xf)
+    raytrace.nfw_sum(xf, yf, raytrace.nfw_params(center_x, center_y, Rs, alpha_Rs), ax, ay)
+    return ax.reshape(x.shape), ay.reshape(x.shape)
 
 
-@functools.lru_cache(maxsize=None)
-def _sie():
-    return LensModel(["SIE"]).lens_model.func_list[0]
-
-
-@functools.lru_cache(maxsize=None)
-def _sersic():
-    return LightModel(["SERSIC_ELLIPSE"]).func_list[0]
+def _halos(subhalos: dict | None) -> np.ndarray:
+    if subhalos is None or not len(subhalos["x"]):
+        return _NO_HALOS
+    return raytrace.nfw_params(subhalos["x"], subhalos["y"], subhalos["Rs"], subhalos["alpha_Rs"])
 
 
 def deflection(x, y, lens: dict, subhalos: dict | None):
     """Total deflection (arcsec) at (x, y): SIE, the mass sheet and the subhalos.
 
     lens: SIE keys and `kappa_sheet`. subhalos: arrays `x`, `y`, `Rs`, `alpha_Rs` (or None).
+    Returns (alpha_x, alpha_y) shaped like x.
     """
-    ax, ay = _sie().derivatives(x, y, theta_E=lens["theta_E"], e1=lens["e1"], e2=lens["e2"],
-                                center_x=lens["center_x"], center_y=lens["center_y"])
-    kappa = lens.get("kappa_sheet", 0.0)
-    if kappa:
-        ax = ax + kappa * (x - lens["center_x"])
-        ay = ay + kappa * (y - lens["center_y"])
-    if subhalos is not None and len(subhalos["x"]):
-        sx, sy = nfw_deflection(x, y, subhalos["x"], subhalos["y"], subhalos["Rs"], subhalos["alpha_Rs"])
-        ax, ay = ax + sx, ay + sy
-    return ax, ay
+    x = np.asarray(x, dtype=np.float64)
+    xf = np.ascontiguousarray(x.ravel())
+    yf = np.ascontiguousarray(np.broadcast_to(np.asarray(y, dtype=np.float64), x.shape).ravel())
+    ax, ay = np.empty_like(xf), np.empty_like(xf)
+    raytrace.deflect(xf, yf, raytrace.sie_params(lens), _halos(subhalos), ax, ay)
+    return ax.reshape(x.shape), ay.reshape(x.shape)
 
 
 def surface_brightness(bx, by, source: dict):
     """Source surface brightness (counts/s/arcsec^2) at source-plane points (bx, by)."""
-    sersic = _sersic()
-    total = np.zeros_like(bx)
-    for k in range(len(source["amp"])):
-        total += sersic.function(bx, by, amp=source["amp"][k], R_sersic=source["R_sersic"][k],
-                                 n_sersic=source["n_sersic"][k], e1=source["e1"][k], e2=source["e2"][k],
-                                 center_x=source["center_x"][k], center_y=source["center_y"][k])
-    return total
+    return raytrace.sersic(np.asarray(bx, np.float64), np.asarray(by, np.float64), raytrace.sersic_params(source))
 
 
 # --------------------------------------------------------------------------- fast renderer
@@ -197,80 +160,12 @@ def _grid(n: int, dpix: float, fwhm: float, numerics: Numerics) -> _Grid:
     return _Grid(n, dpix, offsets, np.stack([px.ravel(), py.ravel()], axis=1), blur_low, blur_local, reach)
 
 
-@numba.njit(cache=True)
-def _catmull_rom(fx, fy, x0, d, xs, ys, ax, ay):
-    n0, n1 = fx.shape
-    wu = np.empty(4)
-    wv = np.empty(4)
-    for k in range(xs.shape[0]):
-        u = (xs[k] - x0) / d
-        v = (ys[k] - x0) / d
-        j = int(np.floor(u))
-        i = int(np.floor(v))
-        for w, t in ((wu, u - j), (wv, v - i)):
-            t2 = t * t
-            t3 = t2 * t
-            w[0] = 0.5 * (-t3 + 2.0 * t2 - t)
-            w[1] = 0.5 * (3.0 * t3 - 5.0 * t2 + 2.0)
-            w[2] = 0.5 * (-3.0 * t3 + 4.0 * t2 + t)
-            w[3] = 0.5 * (t3 - t2)
-        sx = 0.0
-        sy = 0.0
-        for a in range(4):
-            ii = i - 1 + a
-            if ii < 0 or ii >= n0:
-                continue
-            for b in range(4):
-                jj = j - 1 + b
-                if jj < 0 or jj >= n1:
-                    continue
-                w = wv[a] * wu[b]
-                sx += w * fx[ii, jj]
-                sy += w * fy[ii, jj]
-        ax[k] += sx
-        ay[k] += sy
+_TWIN_CACHE: list = []  # one entry: (key, macro-only image) of the last lens and source rendered
 
 
-class _Scene:
-    """Deflections of one lens on the rays of any pixels at any level, computed once and reused:
-    the macro-only twin and the substructure image of an example share the SIE part."""
-
-    def __init__(self, grid: _Grid, lens: dict):
-        self.grid, self.lens = grid, lens
-        self._sie = {}  # level -> (alpha_x, alpha_y, done) over all pixels
-        self.twins = {}  # source key -> macro-only image
-
-    def rays(self, s: int, pixels: np.ndarray):
-        """(len(pixels), s*s) ray positions (arcsec) of the given flat pixel indices."""
-        c, off = self.grid.centres[pixels], self.grid.offsets[s]
-        return c[:, None, 0] + off[None, :, 0], c[:, None, 1] + off[None, :, 1]
-
-    def sie(self, s: int, pixels: np.ndarray):
-        """SIE deflections (arcsec) on the rays of `pixels` at level s, computed once each."""
-        n2 = self.grid.n ** 2
-        if s not in self._sie:
-            self._sie[s] = (np.empty((n2, s * s)), np.empty((n2, s * s)), np.zeros(n2, bool))
-        ax, ay, done = self._sie[s]
-        todo = pixels[~done[pixels]]
-        if len(todo):
-            done[todo] = True
-            tx, ty = self.rays(s, todo)
-            l = self.lens
-            ax[todo], ay[todo] = _sie().derivatives(tx, ty, theta_E=l["theta_E"], e1=l["e1"], e2=l["e2"],
-                                                    center_x=l["center_x"], center_y=l["center_y"])
-        return ax[pixels], ay[pixels]
-
-
-_SCENE_CACHE: list = []  # one entry: (key, scene)
-
-
-def _scene(grid: _Grid, lens: dict) -> _Scene:
-    key = (id(grid),) + tuple(float(lens[k]) for k in ("theta_E", "e1", "e2", "center_x", "center_y"))
-    if _SCENE_CACHE and _SCENE_CACHE[0][0] == key:
-        return _SCENE_CACHE[0][1]
-    scene = _Scene(grid, lens)
-    _SCENE_CACHE[:] = [(key, scene)]
-    return scene
+def _twin_key(grid: _Grid, lens: dict, source: dict):
+    return (id(grid),) + tuple(float(lens[k]) for k in ("theta_E", "e1", "e2", "center_x", "center_y")) + tuple(
+        np.asarray(source[k], np.float64).tobytes() for k in sorted(source))
 
 
 def _split_subhalos(subhalos: dict | None, light_mass: float):
@@ -284,15 +179,35 @@ def _split_subhalos(subhalos: dict | None, light_mass: float):
     return pick(heavy), (pick(~heavy) if (~heavy).any() else None)
 
 
-def _light_field(grid: _Grid, light: dict, region: np.ndarray):
-    """Deflection (n, n) x 2 of the light subhalos at the pixel centres of `region` grown by the
-    interpolation stencil; zero elsewhere."""
-    n = grid.n
-    nodes = np.flatnonzero(ndimage.binary_dilation(region, iterations=2))
-    fx, fy = np.zeros(n * n), np.zeros(n * n)
-    c = grid.centres[nodes]
-    fx[nodes], fy[nodes] = nfw_deflection(c[:, 0], c[:, 1], light["x"], light["y"], light["Rs"], light["alpha_Rs"])
-    return fx.reshape(n, n), fy.reshape(n, n)
+def _light_field(grid: _Grid, light: dict, region: np.ndarray, step: int):
+    """Deflection (arcsec) of the light subhalos on the nodes of a grid of `step` pixels from
+    the centre of pixel 0 that the Catmull-Rom stencils of the `region` pixels reach; zero
+    elsewhere. Returns (fx, fy), each (ceil(n / step) + 2) squared."""
+    m = -(-grid.n // step) + 2
+    coarse = np.zeros((m, m), bool)
+    i, j = np.divmod(np.flatnonzero(region), grid.n)
+    coarse[i // step, j // step] = True
+    nodes = np.flatnonzero(ndimage.binary_dilation(coarse, np.ones((3, 3), bool), iterations=2))
+    ni, nj = np.divmod(nodes, m)
+    x0, d = grid.centres[0, 0], grid.dpix * step
+    fx, fy = np.zeros(m * m), np.zeros(m * m)
+    fx[nodes], fy[nodes] = nfw_deflection(x0 + nj * d, x0 + ni * d, light["x"], light["y"], light["Rs"],
+                                          light["alpha_Rs"])
+    return fx.reshape(m, m), fy.reshape(m, m)
+
+
+def _laplacian(sb: np.ndarray) -> np.ndarray:
+    """5-point Laplacian (times the pixel area) of an image sampled at pixel centres."""
+    p = np.pad(sb, 1, mode="edge")
+    return p[:-2, 1:-1] + p[2:, 1:-1] + p[1:-1, :-2] + p[1:-1, 2:] - 4 * sb
+
+
+def _midpoint_error(sb: np.ndarray) -> np.ndarray:
+    """Error estimate of pixel means taken from one ray per pixel: the midpoint rule misses
+    d^2/24 of the Laplacian, here at its largest over each pixel's neighbours so that a feature
+    between two centres flags both. (Adding that term back made the images worse: where it is
+    large the image is not smooth on the pixel scale.)"""
+    return ndimage.maximum_filter(np.abs(_laplacian(sb)) / 24, size=3, mode="nearest")
 
 
 def render(config: VariantConfig, lens: dict, subhalos: dict | None, source: dict,
@@ -305,46 +220,38 @@ def render(config: VariantConfig, lens: dict, subhalos: dict | None, source: dic
     """
     n, levels = config.num_pixels, numerics.levels
     grid = _grid(n, config.pixel_scale, config.psf_fwhm, numerics)
-    scene = _scene(grid, lens)
     heavy, light = _split_subhalos(subhalos, numerics.light_mass)
-    kappa, cx, cy = lens.get("kappa_sheet", 0.0), lens["center_x"], lens["center_y"]
-    field = region = None
-    source_key = tuple(np.asarray(source[k], np.float64).tobytes() for k in sorted(source))
-    if subhalos is None and not kappa and source_key in scene.twins:
-        return scene.twins[source_key].copy()
+    smooth = subhalos is None and not lens.get("kappa_sheet", 0.0)
+    key = _twin_key(grid, lens, source)
+    cached = _TWIN_CACHE[0][1] if _TWIN_CACHE and _TWIN_CACHE[0][0] == key else None
+    if smooth and cached is not None:
+        return cached.copy()
+    fx = fy = np.zeros((0, 0))
+    region = np.zeros(n * n, bool)
     if light is not None:
-        twin = scene.twins.get(source_key)
-        if twin is None:
-            twin = render(config, {k: v for k, v in lens.items() if k != "kappa_sheet"}, None, source, numerics)
+        twin = cached if cached is not None else macro_image(config, lens, source, numerics)
         region = twin > numerics.region_threshold * twin.max()
         region = ndimage.binary_dilation(region, iterations=numerics.region_grow).ravel()
-        field = _light_field(grid, light, region.reshape(n, n))
+        fx, fy = _light_field(grid, light, region, numerics.field_step)
+    sie, src = raytrace.sie_params(lens), raytrace.sersic_params(source)
+    halos = _halos(heavy)
+    x0 = float(grid.centres[0, 0])
 
     def brightness(s, pixels):
-        x, y = scene.rays(s, pixels)
-        ax, ay = scene.sie(s, pixels)
-        ax, ay = ax + kappa * (x - cx), ay + kappa * (y - cy)
-        if heavy is not None:
-            hx, hy = nfw_deflection(x, y, heavy["x"], heavy["y"], heavy["Rs"], heavy["alpha_Rs"])
-            ax, ay = ax + hx, ay + hy
-        if field is not None:
-            inside = region[pixels]
-            lx, ly = np.zeros(x[inside].size), np.zeros(x[inside].size)
-            _catmull_rom(field[0], field[1], grid.centres[0, 0], grid.dpix, np.ascontiguousarray(x[inside].ravel()),
-                         np.ascontiguousarray(y[inside].ravel()), lx, ly)
-            ax[inside] += lx.reshape(-1, s * s)
-            ay[inside] += ly.reshape(-1, s * s)
-        return surface_brightness(x - ax, y - ay, source)
+        bx, by = np.empty((len(pixels), s * s)), np.empty((len(pixels), s * s))
+        raytrace.trace_pixels(pixels, s, n, x0, grid.dpix, sie, halos, fx, fy, grid.dpix * numerics.field_step,
+                              region, bx, by)
+        return raytrace.sersic(bx, by, src)
 
     low, top = levels[0], levels[-1]
     pixels = np.arange(n * n)
     sb0 = brightness(low, pixels)
+    change = _midpoint_error(sb0.reshape(n, n)).ravel() if low == 1 else sb0.max(axis=1) - sb0.min(axis=1)
     low_image = sb0.reshape(n, n, low, low).transpose(0, 2, 1, 3).reshape(n * low, n * low)
     image = grid.blur_low @ low_image @ grid.blur_low.T
     up = lambda b, s: np.repeat(np.repeat(b.reshape(-1, s, s), top // s, 1), top // s, 2)  # noqa: E731
     mean = sb0.mean(axis=1)
     scale = numerics.tolerance * mean.max()
-    change = sb0.max(axis=1) - sb0.min(axis=1)
     refined, blocks = np.zeros(0, int), np.zeros((0, top, top))
     for s in levels[1:]:
         pixels = pixels[change > scale]
@@ -369,8 +276,8 @@ def render(config: VariantConfig, lens: dict, subhalos: dict | None, source: dic
                 padded[i + a, j + b] += delta[:, a, b]
         image = image + padded[w:w + n, w:w + n]
     image = image * config.pixel_scale**2
-    if subhalos is None and not kappa:
-        scene.twins[source_key] = image.copy()
+    if smooth:
+        _TWIN_CACHE[:] = [(key, image.copy())]
     return image
 
 

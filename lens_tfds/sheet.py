@@ -64,8 +64,19 @@ def effective_einstein_radius(lens: dict, subhalos: dict | None, bracket=(0.2, 2
                               xtol: float = 1e-6) -> float:
     """Radius (arcsec) about the lens centre where the mean enclosed convergence falls to 1;
     NaN if it does not fall to 1 inside `bracket`."""
-    f = lambda r: mean_enclosed_convergence(r, lens, subhalos)[0] - 1.0  # noqa: E731
     lo, hi = bracket
+    if subhalos is None and not lens.get("kappa_sheet", 0.0):
+        # The SIE's convergence is homogeneous of degree -1 (its core, 1e-10", aside), so its mean
+        # inside r is <kappa>(1") / r and falls to 1 at r = <kappa>(1"): one ring, no search.
+        r = float(mean_enclosed_convergence(1.0, lens, None)[0])
+        return r if lo <= r <= hi else float("nan")
+    known = {}
+
+    def f(r):  # brentq asks again for the two ends, which are known by then
+        if r not in known:
+            known[r] = mean_enclosed_convergence(r, lens, subhalos)[0] - 1.0
+        return known[r]
+
     if f(lo) < 0 or f(hi) > 0:
         return float("nan")
     return float(optimize.brentq(f, lo, hi, xtol=xtol))

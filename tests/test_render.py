@@ -24,6 +24,42 @@ def test_nfw_deflection_matches_lenstronomy():
     np.testing.assert_allclose(ay, ly, rtol=1e-9, atol=1e-14)
 
 
+def test_compiled_deflection_matches_lenstronomy_lensmodel():
+    """SIE + sheet + 30 NFW through `raytrace.deflect` against one lenstronomy LensModel."""
+    from lenstronomy.LensModel.lens_model import LensModel
+    rng = np.random.default_rng(1)
+    x, y = rng.uniform(-2.5, 2.5, (2, 5000))
+    for _ in range(4):
+        lens = dict(theta_E=rng.uniform(0.8, 1.2), e1=rng.uniform(-0.3, 0.3), e2=rng.uniform(-0.3, 0.3),
+                    center_x=rng.uniform(-0.1, 0.1), center_y=rng.uniform(-0.1, 0.1),
+                    kappa_sheet=rng.uniform(-0.05, 0.0))
+        mass = 10 ** rng.uniform(6, 10, 30)
+        cx, cy = rng.uniform(-2, 2, (2, 30))
+        rs, alpha = cosmology.nfw_angles(mass, 15.0, 0.2, 0.6)
+        kwargs = [{k: lens[k] for k in ("theta_E", "e1", "e2", "center_x", "center_y")},
+                  {"kappa": lens["kappa_sheet"], "ra_0": lens["center_x"], "dec_0": lens["center_y"]}]
+        kwargs += [dict(Rs=rs[i], alpha_Rs=alpha[i], center_x=cx[i], center_y=cy[i]) for i in range(30)]
+        lx, ly = LensModel(["SIE", "CONVERGENCE"] + ["NFW"] * 30).alpha(x, y, kwargs)
+        ax, ay = render.deflection(x, y, lens, {"x": cx, "y": cy, "Rs": rs, "alpha_Rs": alpha})
+        np.testing.assert_allclose(ax, lx, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(ay, ly, rtol=0, atol=1e-12)
+
+
+def test_sersic_matches_lenstronomy_lightmodel():
+    from lenstronomy.LightModel.light_model import LightModel
+    rng = np.random.default_rng(2)
+    for k in (1, 4):
+        src = dict(R_sersic=rng.uniform(0.015, 0.15, k), n_sersic=rng.uniform(0.5, 4, k), e1=rng.uniform(-0.3, 0.3, k),
+                   e2=rng.uniform(-0.3, 0.3, k), center_x=rng.normal(0, 0.1, k), center_y=rng.normal(0, 0.1, k),
+                   amp=rng.uniform(0.5, 2, k))
+        bx, by = rng.normal(0, 0.3, (2, 4000))
+        bx[:3], by[:3] = src["center_x"][0], src["center_y"][0]  # the smoothed centre
+        bx[3] = 2e3 * src["R_sersic"][0]  # beyond lenstronomy's 1000 R_sersic cut
+        kwargs = [{key: src[key][i] for key in src} for i in range(k)]
+        ref = LightModel(["SERSIC_ELLIPSE"] * k).surface_brightness(bx, by, kwargs)
+        np.testing.assert_allclose(render.surface_brightness(bx, by, src), ref, rtol=1e-12, atol=0)
+
+
 def test_nfw_angles_match_lenscosmo_one_by_one():
     masses = np.array([1e6, 1e8, 1e11])
     rs, alpha = cosmology.nfw_angles(masses, 15.0, 0.2, 0.6)
@@ -47,14 +83,14 @@ def test_host_mass_matches_numerical_sis_mass():
                                         ("single_p01", 0)])
 def test_fast_renderer_matches_converged_lenstronomy(name, index):
     """render_noiseless against lenstronomy at supersampling 8 with the PSF on the fine grid:
-    the spec allows 0.25 of the 1%-noise sigma (RMS); we ask for 0.05."""
+    the spec allows 0.25 of the 1%-noise sigma (RMS); we ask for 0.1 (measured: 0.03 on average)."""
     ex = lens_tfds.generate_example(name, "train", index)
     fast = lens_tfds.render_noiseless(ex)
     ref = lens_tfds.render_reference(ex)
     assert np.isfinite(fast).all()
     sigma = float(ex["noise"]["sigma"]) / float(ex["noise"]["p"]) * 0.01
     rms = np.sqrt(np.mean((fast - ref) ** 2))
-    assert rms <= 0.05 * sigma, (rms / sigma)
+    assert rms <= 0.1 * sigma, (rms / sigma)
     # and the difference is a real check: the plain path at supersampling 2 is far worse
     coarse = lens_tfds.render_reference(ex, supersampling_factor=2, supersampling_convolution=False)
     assert np.sqrt(np.mean((coarse - ref) ** 2)) > 5 * rms

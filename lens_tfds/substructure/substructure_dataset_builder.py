@@ -28,12 +28,17 @@ class SubstructureConfig(tfds.core.BuilderConfig):
 class Builder(tfds.core.GeneratorBasedBuilder):
     """Simulated strong-lens images, macro-only (label 0) and with subhalos (label 1)."""
 
-    VERSION = tfds.core.Version("1.1.0")
+    VERSION = tfds.core.Version("1.2.0")
     RELEASE_NOTES = {
         "1.0.0": "First release: the 12 variants of Diaz Rivero & Dvorkin (2019).",
         "1.1.0": "Faster renderer: supersampling 2 -> 4 -> 8 refined per pixel by an error estimate, "
                  "subhalos below 1e8 M_sun through an interpolated field; images change by < 0.02 of "
                  "the 1%-noise sigma (RMS). Einstein-radius check in a one-pixel bracket.",
+        "1.2.0": "Compiled ray tracing (SIE, sheet and NFW in one pass, numpy SIMD Sersic); one ray per "
+                 "pixel first, refined to 2 -> 4 -> 8 where the midpoint-rule error estimate asks; the "
+                 "light-subhalo field on nodes every 2 pixels; the macro-only Einstein radius in closed "
+                 "form. Images change by about 0.03 of the 1%-noise sigma (RMS), still 0.03 from the "
+                 "converged render.",
     }
     BUILDER_CONFIGS = [
         SubstructureConfig(name=v.name, variant=v, description=(

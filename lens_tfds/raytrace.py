@@ -1,0 +1,225 @@
+"""Compiled per-ray kernels: deflections (SIE, mass sheet, NFW sum, interpolated field) and the
+Sersic surface brightness at the deflected positions, in one pass over the rays.
+
+Each formula is lenstronomy's, term for term (the tests compare them on random inputs):
+- SIE: `NIE` with lenstronomy's SIE smoothing (`s_scale` = 1e-10) and its `param_conv`;
+- NFW: `NFW.derivatives`, summed over halos;
+- SERSIC_ELLIPSE: `SersicElliptic.function` (product-average radius, lenstronomy's inner
+  smoothing, zero beyond 1000 R_sersic).
+Parameters travel as small float arrays made by `sie_params`, `nfw_params` and `sersic_params`,
+so one compiled function serves every truth. Units: arcsec, counts/s/arcsec^2.
+"""
+from __future__ import annotations
+
+import functools
+
+import numba
+import numpy as np
+from lenstronomy.LensModel.lens_model import LensModel
+from lenstronomy.LightModel.light_model import LightModel
+
+_LN_HALF = np.log(0.5)
+
+
+@functools.lru_cache(maxsize=None)
+def _sie_profile():
+    return LensModel(["SIE"]).lens_model.func_list[0]
+
+
+@functools.lru_cache(maxsize=None)
+def _sersic_profile():
+    return LightModel(["SERSIC_ELLIPSE"]).func_list[0]
+
+
+def sie_params(lens: dict) -> np.ndarray:
+    """[center_x, center_y, b, s, q, cos phi, sin phi, kappa_sheet]: lenstronomy's NIE major-axis
+    parameters of the SIE, and the sheet (0 when absent)."""
+    sie = _sie_profile()
+    b, s, q, phi = sie.profile.param_conv(lens["theta_E"], lens["e1"], lens["e2"], sie._s_scale)
+    q = min(q, 0.99999999)  # lenstronomy's guard for the round case
+    return np.array([lens["center_x"], lens["center_y"], b, s, q, np.cos(phi), np.sin(phi),
+                     lens.get("kappa_sheet", 0.0)], dtype=np.float64)
+
+
+def nfw_params(x, y, Rs, alpha_Rs) -> np.ndarray:
+    """(K, 4) rows [center_x, center_y, Rs, norm] with norm = alpha_Rs / (Rs (1 + ln 1/2)), so that
+    the deflection is norm * g(u) / u^2 * (dx, dy), u = r / Rs (lenstronomy's NFW)."""
+    rs = np.maximum(np.asarray(Rs, dtype=np.float64).ravel(), 1e-7)
+    norm = np.asarray(alpha_Rs, dtype=np.float64).ravel() / (rs * (1.0 + _LN_HALF))
+    return np.ascontiguousarray(np.stack([np.asarray(x, np.float64).ravel(), np.asarray(y, np.float64).ravel(),
+                                          rs, norm], axis=1))
+
+
+def sersic_params(source: dict) -> np.ndarray:
+    """(C, 11) rows [center_x, center_y, a11, a12, a21, a22, R_sersic, b_n, 1/n, amp, smoothing]:
+    the linear map to lenstronomy's product-average elliptical coordinates and the profile
+    constants (radii floored at lenstronomy's smoothing, arcsec)."""
+    sersic = _sersic_profile()
+    if sersic._sersic_major_axis:
+        raise NotImplementedError("the kernel follows lenstronomy's product-average Sersic radius")
+    e1, e2 = np.asarray(source["e1"], np.float64), np.asarray(source["e2"], np.float64)
+    norm = np.sqrt(np.maximum(np.abs(1 - e1**2 - e2**2), 0.000001))
+    n = np.asarray(source["n_sersic"], np.float64)
+    rows = [source["center_x"], source["center_y"], (1 - e1) / norm, -e2 / norm, -e2 / norm, (1 + e1) / norm,
+            np.maximum(sersic._smoothing, np.maximum(0, source["R_sersic"])), sersic.b_n(n), 1.0 / n,
+            source["amp"], sersic._smoothing]
+    return np.ascontiguousarray(np.stack([np.asarray(r, np.float64) * np.ones_like(e1) for r in rows], axis=1))
+
+
+@numba.njit(cache=True, inline="always")
+def _sie_deflection(x, y, p):
+    dx, dy = x - p[0], y - p[1]
+    b, s, q, c, sn = p[2], p[3], p[4], p[5], p[6]
+    xr = dx * c + dy * sn
+    yr = -dx * sn + dy * c
+    psi = np.sqrt(q * q * (s * s + xr * xr) + yr * yr)
+    e = np.sqrt(1.0 - q * q)
+    fx = b / e * np.arctan(e * xr / (psi + s))
+    fy = b / e * np.arctanh(e * yr / (psi + q * q * s))
+    return fx * c - fy * sn + p[7] * dx, fx * sn + fy * c + p[7] * dy
+
+
+@numba.njit(cache=True, inline="always")
+def _nfw_g_over_u2(u):
+    if u < 1.0:
+        w = np.sqrt(1.0 - u * u)  # arccosh(1/u) = log((1 + w) / u)
+        g = np.log(u / 2.0) + np.log((1.0 + w) / u) / w
+    elif u > 1.0:
+        g = np.log(u / 2.0) + np.arccos(1.0 / u) / np.sqrt(u * u - 1.0)
+    else:
+        g = 1.0 + np.log(0.5)
+    return g / (u * u)
+
+
+@numba.njit(cache=True, inline="always")
+def _nfw_deflection(x, y, halos):
+    ax = 0.0
+    ay = 0.0
+    for j in range(halos.shape[0]):
+        dx = x - halos[j, 0]
+        dy = y - halos[j, 1]
+        r = max(np.sqrt(dx * dx + dy * dy), 1e-8)
+        u = max(r / halos[j, 2], 1e-6)
+        f = halos[j, 3] * _nfw_g_over_u2(u)
+        ax += f * dx
+        ay += f * dy
+    return ax, ay
+
+
+@numba.njit(cache=True)
+def nfw_sum(x, y, halos, ax, ay):
+    """Add the summed NFW deflection (arcsec) of `halos` (`nfw_params`) at the points to ax, ay."""
+    for i in range(x.shape[0]):
+        hx, hy = _nfw_deflection(x[i], y[i], halos)
+        ax[i] += hx
+        ay[i] += hy
+
+
+@numba.njit(cache=True, inline="always")
+def _cr_weights(t, w):
+    t2 = t * t
+    t3 = t2 * t
+    w[0] = 0.5 * (-t3 + 2.0 * t2 - t)
+    w[1] = 0.5 * (3.0 * t3 - 5.0 * t2 + 2.0)
+    w[2] = 0.5 * (-3.0 * t3 + 4.0 * t2 + t)
+    w[3] = 0.5 * (t3 - t2)
+
+
+@numba.njit(cache=True, inline="always")
+def _catmull_rom(fx, fy, x0, d, x, y, wu, wv):
+    n0, n1 = fx.shape
+    u = (x - x0) / d
+    v = (y - x0) / d
+    j = int(np.floor(u))
+    i = int(np.floor(v))
+    _cr_weights(u - j, wu)
+    _cr_weights(v - i, wv)
+    sx = 0.0
+    sy = 0.0
+    for a in range(4):
+        ii = i - 1 + a
+        if ii < 0 or ii >= n0:
+            continue
+        for b in range(4):
+            jj = j - 1 + b
+            if jj < 0 or jj >= n1:
+                continue
+            w = wv[a] * wu[b]
+            sx += w * fx[ii, jj]
+            sy += w * fy[ii, jj]
+    return sx, sy
+
+
+@numba.njit(cache=True)
+def catmull_rom(fx, fy, x0, d, x, y, ax, ay):
+    """Add the Catmull-Rom interpolation of the field (fx, fy), sampled on the square grid with
+    origin x0 and spacing d (arcsec), at the points (x, y) to ax, ay."""
+    wu = np.empty(4)
+    wv = np.empty(4)
+    for k in range(x.shape[0]):
+        sx, sy = _catmull_rom(fx, fy, x0, d, x[k], y[k], wu, wv)
+        ax[k] += sx
+        ay[k] += sy
+
+
+@numba.njit(cache=True)
+def deflect(x, y, sie, halos, ax, ay):
+    """Deflection (arcsec) of the SIE and sheet (`sie_params`) plus the halos, written to ax, ay."""
+    for i in range(x.shape[0]):
+        sx, sy = _sie_deflection(x[i], y[i], sie)
+        hx, hy = _nfw_deflection(x[i], y[i], halos)
+        ax[i] = sx + hx
+        ay[i] = sy + hy
+
+
+@numba.njit(cache=True)
+def trace_pixels(pixels, s, n, x0, d, sie, halos, fx, fy, fd, field_on, bx, by):
+    """Source-plane positions (arcsec) of the s x s rays of each flat pixel index, written to
+    bx, by (len(pixels), s*s), rays row-major inside the pixel (x along the row).
+
+    The deflection is SIE + sheet + halos, plus the field (fx, fy), sampled on a grid of spacing
+    fd from the centre of pixel 0, interpolated to the rays of pixels with field_on set; x0 and d
+    are the centre of pixel 0 and the pixel size (arcsec).
+    """
+    wu = np.empty(4)
+    wv = np.empty(4)
+    use_field = fx.shape[0] > 0
+    for k in range(pixels.shape[0]):
+        p = pixels[k]
+        i = p // n
+        j = p - i * n
+        cx = x0 + j * d
+        cy = x0 + i * d
+        on = use_field and field_on[p]
+        for a in range(s):
+            y = cy + ((a + 0.5) / s - 0.5) * d
+            for b in range(s):
+                x = cx + ((b + 0.5) / s - 0.5) * d
+                ax, ay = _sie_deflection(x, y, sie)
+                hx, hy = _nfw_deflection(x, y, halos)
+                ax += hx
+                ay += hy
+                if on:
+                    lx, ly = _catmull_rom(fx, fy, x0, fd, x, y, wu, wv)
+                    ax += lx
+                    ay += ly
+                bx[k, a * s + b] = x - ax
+                by[k, a * s + b] = y - ay
+
+
+def sersic(bx: np.ndarray, by: np.ndarray, src: np.ndarray) -> np.ndarray:
+    """Surface brightness (counts/s/arcsec^2) of the clumps `src` (`sersic_params`) at the
+    source-plane points, shaped like bx.
+
+    numpy rather than numba: its SIMD exp and log are about ten times faster than the scalar
+    ones a compiled loop calls, and three of them per clump are most of a ray's cost.
+    """
+    total = np.zeros_like(bx)
+    for c in src:
+        xs, ys = bx - c[0], by - c[1]
+        xe = c[2] * xs + c[3] * ys
+        ye = c[4] * xs + c[5] * ys
+        r2 = np.maximum(xe * xe + ye * ye, c[10] ** 2) / c[6] ** 2  # (R / R_sersic)^2
+        value = c[9] * np.exp(c[7] - c[7] * np.exp((0.5 * c[8]) * np.log(r2)))
+        total += np.where(r2 <= 1e6, value, 0.0)  # lenstronomy zeroes beyond 1000 R_sersic
+    return total
