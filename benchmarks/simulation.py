@@ -3,10 +3,12 @@
     python benchmarks/simulation.py [--n 20] [--scaling 200]
 
 Per population it prints the cost of one example as the builder makes it
-(`lens_tfds.generate_example`, one process) and of rendering the same truth through the plain
-lenstronomy path at supersampling 2 (one NFW entry per subhalo, PSF on the pixel grid), the
-speed-up, and the error of each against the converged render (lenstronomy at supersampling 8,
-PSF on the fine grid) in units of the image's 1%-noise sigma (RMS over the image). Then the
+(`lens_tfds.generate_example`, one process), of rendering only its noiseless image with the
+datasets' renderer (twin included where the light field needs it), and of rendering the same
+truth through the plain lenstronomy path at supersampling 2 (one NFW entry per subhalo, PSF on
+the pixel grid), the two speed-ups, and the error of each against the converged render
+(lenstronomy at supersampling 8, PSF on the fine grid) in units of the image's 1%-noise sigma
+(RMS over the image). Then the
 Beam build throughput with 1 and 2 worker processes, the peak memory of a worker, and the
 separable against the dense Cholesky sampler of the correlated noise.
 """
@@ -25,7 +27,7 @@ import time
 import numpy as np
 
 import lens_tfds
-from lens_tfds import noise
+from lens_tfds import noise, render
 from lens_tfds.config import CONFIGS
 
 POPULATIONS = ("single_p01", "nsub_p01", "fsub_p01", "anywhere_p01")
@@ -36,11 +38,15 @@ def sigma_1pct(example) -> float:
 
 
 def compare(config_name: str, n: int) -> dict:
-    ours, plain, err_ours, err_plain = [], [], [], []
+    ours, render_only, plain, err_ours, err_plain = [], [], [], [], []
     for i in range(n):
         t0 = time.perf_counter()
         ex = lens_tfds.generate_example(config_name, "train", i)
         ours.append(time.perf_counter() - t0)
+        render._TWIN_CACHE.clear()  # the light field's region needs the twin: count it
+        t0 = time.perf_counter()
+        lens_tfds.render_noiseless(ex)
+        render_only.append(time.perf_counter() - t0)
         t0 = time.perf_counter()
         coarse = lens_tfds.render_reference(ex, supersampling_factor=2, supersampling_convolution=False)
         plain.append(time.perf_counter() - t0)
@@ -48,7 +54,7 @@ def compare(config_name: str, n: int) -> dict:
         s = sigma_1pct(ex)
         err_ours.append(np.sqrt(np.mean((lens_tfds.render_noiseless(ex) - converged) ** 2)) / s)
         err_plain.append(np.sqrt(np.mean((coarse - converged) ** 2)) / s)
-    return dict(ours=np.array(ours), plain=np.array(plain), err_ours=np.array(err_ours), err_plain=np.array(err_plain))
+    return dict(ours=np.array(ours), render=np.array(render_only), plain=np.array(plain), err_ours=np.array(err_ours), err_plain=np.array(err_plain))
 
 
 def beam_seconds(config_name: str, n: int, workers: int) -> float:
@@ -126,12 +132,14 @@ def main(argv=None):
     args = parser.parse_args(argv)
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}")
     lens_tfds.generate_example("nsub_p01", "train", 1)  # compile the kernels first
-    print(f"{'config':14s} {'ours ms':>8s} {'plain ss2 ms':>12s} {'speed-up':>8s} "
-          f"{'err ours':>9s} {'err plain':>9s}   (per image, mean; errors in 1%-noise sigma, mean [max])")
+    print(f"{'config':14s} {'ours ms':>8s} {'render ms':>9s} {'plain ss2 ms':>12s} {'speed-up':>8s} "
+          f"{'render x':>8s} {'err ours':>13s} {'err plain':>12s}   (per image, mean; errors in 1%-noise sigma, "
+          "mean [max])")
     for name in POPULATIONS:
         r = compare(name, args.n)
-        print(f"{name:14s} {r['ours'].mean() * 1e3:8.1f} {r['plain'].mean() * 1e3:12.1f} "
-              f"{r['plain'].sum() / r['ours'].sum():8.1f} {r['err_ours'].mean():5.3f} [{r['err_ours'].max():.3f}] "
+        print(f"{name:14s} {r['ours'].mean() * 1e3:8.1f} {r['render'].mean() * 1e3:9.1f} {r['plain'].mean() * 1e3:12.1f} "
+              f"{r['plain'].sum() / r['ours'].sum():8.1f} {r['plain'].sum() / r['render'].sum():8.1f} "
+              f"{r['err_ours'].mean():5.3f} [{r['err_ours'].max():.3f}] "
               f"{r['err_plain'].mean():5.2f} [{r['err_plain'].max():.2f}]", flush=True)
     one = beam_throughput(args.scaling_config, args.scaling, 1)
     two = beam_throughput(args.scaling_config, args.scaling, 2)

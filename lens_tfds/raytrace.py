@@ -215,11 +215,25 @@ def sersic(bx: np.ndarray, by: np.ndarray, src: np.ndarray) -> np.ndarray:
     ones a compiled loop calls, and three of them per clump are most of a ray's cost.
     """
     total = np.zeros_like(bx)
-    for c in src:
-        xs, ys = bx - c[0], by - c[1]
-        xe = c[2] * xs + c[3] * ys
-        ye = c[4] * xs + c[5] * ys
-        r2 = np.maximum(xe * xe + ye * ye, c[10] ** 2) / c[6] ** 2  # (R / R_sersic)^2
-        value = c[9] * np.exp(c[7] - c[7] * np.exp((0.5 * c[8]) * np.log(r2)))
-        total += np.where(r2 <= 1e6, value, 0.0)  # lenstronomy zeroes beyond 1000 R_sersic
+    xs, ys, xe, ye = (np.empty_like(bx) for _ in range(4))
+    for c in src:  # in place, in the order of the formula: no temporaries of the size of bx
+        np.subtract(bx, c[0], out=xs)
+        np.subtract(by, c[1], out=ys)
+        np.multiply(xs, c[2], out=xe)
+        xe += np.multiply(ys, c[3], out=ye)
+        np.multiply(xs, c[4], out=ye)
+        ye += np.multiply(ys, c[5], out=xs)
+        r2 = np.multiply(xe, xe, out=xs)
+        r2 += np.multiply(ye, ye, out=ys)
+        np.maximum(r2, c[10] ** 2, out=r2)
+        r2 /= c[6] ** 2  # (R / R_sersic)^2
+        value = np.log(r2, out=xe)
+        value *= 0.5 * c[8]
+        np.exp(value, out=value)
+        value *= c[7]
+        np.subtract(c[7], value, out=value)
+        np.exp(value, out=value)
+        value *= c[9]
+        value[r2 > 1e6] = 0.0  # lenstronomy zeroes beyond 1000 R_sersic
+        total += value
     return total

@@ -252,18 +252,22 @@ def render(config: VariantConfig, lens: dict, subhalos: dict | None, source: dic
     up = lambda b, s: np.repeat(np.repeat(b.reshape(-1, s, s), top // s, 1), top // s, 2)  # noqa: E731
     mean = sb0.mean(axis=1)
     scale = numerics.tolerance * mean.max()
-    refined, blocks = np.zeros(0, int), np.zeros((0, top, top))
+    # Each level refines a subset of the previous one, so the refined pixels are those of the
+    # second level, and `where` points into them.
+    refined = np.flatnonzero(change > scale)
+    blocks = np.empty((len(refined), top, top))
+    where = np.arange(len(refined))
+    pixels = refined
     for s in levels[1:]:
-        pixels = pixels[change > scale]
         if not len(pixels):
             break
         sb = brightness(s, pixels)
-        keep = ~np.isin(refined, pixels)
-        refined = np.concatenate([refined[keep], pixels])
-        blocks = np.concatenate([blocks[keep], up(sb, s)])
+        blocks[where] = up(sb, s)
         new_mean = sb.mean(axis=1)
         change = np.abs(new_mean - mean[pixels])
         mean[pixels] = new_mean
+        keep = change > scale
+        pixels, where = pixels[keep], where[keep]
     if len(refined):
         # Refined pixels add (their top-level block - their first-level block) through the
         # local PSF-and-bin map, into an image padded by its reach.
