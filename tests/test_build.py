@@ -96,3 +96,24 @@ def test_unusable_data_dir_is_a_clear_error(tmp_path):
     blocker.write_text("not a folder")
     r = build(blocker / "data", check=False)
     assert r.returncode != 0 and "Not a directory" in r.stderr
+
+
+def test_a_split_short_of_examples_fails_the_build_and_keeps_nothing(tmp_path, monkeypatch):
+    """A generator that loses an example (as Beam's local runner did at 2 GB) must not give a
+    dataset that loads as complete."""
+    from lens_tfds.substructure import substructure_dataset_builder as sdb
+    with pytest.raises(RuntimeError, match="train: 3 written, 4 asked for"):
+        sdb.check_split_sizes({"train": 8, "test": 4}, 4, {"train": 3, "test": 4})
+    sdb.check_split_sizes({"train": 8, "test": 4}, None, {"train": 8, "test": 4})
+
+    generate = sdb.Builder._generate_examples
+
+    def lossy(self, split, num_examples):
+        return generate(self, split, 3 if split == "train" else num_examples)
+
+    monkeypatch.setattr(sdb.Builder, "_generate_examples", lossy)
+    builder = sdb.Builder(config=CONFIG, data_dir=str(tmp_path))
+    with pytest.raises(RuntimeError, match="train: 3 written, 4 asked for"):
+        builder.download_and_prepare(download_config=tfds.download.DownloadConfig(max_examples_per_split=4))
+    with pytest.raises(Exception):
+        tfds.load(f"substructure/{CONFIG}", data_dir=str(tmp_path), split="train", download=False)

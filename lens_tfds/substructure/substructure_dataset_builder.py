@@ -25,6 +25,21 @@ class SubstructureConfig(tfds.core.BuilderConfig):
     variant: config_lib.VariantConfig | None = None
 
 
+def check_split_sizes(sizes: dict[str, int], max_examples: int | None, written: dict[str, int]) -> None:
+    """Raise RuntimeError naming every split whose written count is not the one asked for.
+
+    Why: Beam's FnApiRunner in multi_processing mode dropped whole shards of a 2 GB split
+    without an error (nsub_p01, 62,132 of 80,000 training examples written), and TFDS does
+    not compare the count with what the builder generates.
+    """
+    wrong = [f"{split}: {written.get(split, 0)} written, {min(n, max_examples or n)} asked for"
+             for split, n in sizes.items() if written.get(split, 0) != min(n, max_examples or n)]
+    if wrong:
+        raise RuntimeError("incomplete build, nothing was kept (" + "; ".join(wrong) + "). Examples were lost "
+                           "on the way to the files: with Beam's local runner, build without Beam or with "
+                           "--nondeterministic_order")
+
+
 class Builder(tfds.core.GeneratorBasedBuilder):
     """Simulated strong-lens images, macro-only (label 0) and with subhalos (label 1)."""
 
@@ -74,7 +89,11 @@ class Builder(tfds.core.GeneratorBasedBuilder):
         # `_generate_examples` returns: remember both so the two paths give the same examples.
         self._use_beam = bool(download_config.beam_options or download_config.beam_runner)
         self._max_examples = download_config.max_examples_per_split
-        return super()._download_and_prepare(dl_manager, download_config)
+        result = super()._download_and_prepare(dl_manager, download_config)
+        # Before TFDS marks the build complete: a short split fails the build instead.
+        check_split_sizes(self.builder_config.variant.split_sizes, self._max_examples,
+                          {name: info.num_examples for name, info in self.info.splits.items()})
+        return result
 
     def _split_generators(self, dl_manager):
         sizes = self.builder_config.variant.split_sizes
