@@ -1,0 +1,61 @@
+"""Markdown tables of lens-evaluate results, as docs/RESULTS.md shows them.
+
+    python scripts/results_tables.py eval/nsub_p01/metrics.json [more metrics.json ...]
+
+For each file: overall accuracy, ROC AUC, macro-only accuracy, calibration, then one table per
+m_high bin and one per ideal-observer delta_chi2 bin (accuracy %, 95% Wilson interval). Numbers
+are printed as measured; nothing is typed in by hand.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+
+def _pct(x) -> str:
+    return "-" if x is None else f"{100 * x:.1f}"
+
+
+def _interval(ci) -> str:
+    return "-" if not ci or ci[0] is None else f"{100 * ci[0]:.1f} - {100 * ci[1]:.1f}"
+
+
+def tables(metrics: dict) -> str:
+    """The markdown block of one metrics.json."""
+    mo = metrics["macro_only"]
+    lines = [f"Test split: {metrics['n']} images. Overall accuracy {_pct(metrics['accuracy'])}%, "
+             f"ROC AUC {metrics['roc_auc']:.3f}; macro-only images {_pct(mo['accuracy'])}% "
+             f"({mo['n']} images, {_interval(mo.get('ci'))})."]
+    cal = metrics.get("calibration")
+    if cal:
+        lines.append(f"Temperature fitted on validation: T = {cal['temperature']:.3f}; expected calibration "
+                     f"error on test {cal['ece_raw']:.4f} raw, {cal['ece_calibrated']:.4f} calibrated.")
+    lines += ["", "| m_high bin (M_sun) | n | accuracy % | 95% interval |", "|---|---|---|---|"]
+    for b in metrics["substructure_bins"]:
+        lines.append(f"| {b['m_low']:.0e} - {b['m_high']:.0e} | {b['n']} | {_pct(b['accuracy'])} | "
+                     f"{_interval(b['ci'])} |")
+    lines += ["", "| ideal-observer delta_chi2 bin | n | accuracy % | 95% interval |", "|---|---|---|---|"]
+    for b in metrics["delta_chi2_bins"]:
+        hi = b["high"] if isinstance(b["high"], str) else f"{b['high']:g}"  # JSON has no inf: "inf"
+        lines.append(f"| {b['low']:g} - {hi} | {b['n']} | {_pct(b['accuracy'])} | {_interval(b['ci'])} |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("metrics", nargs="+", help="metrics.json files written by lens-evaluate")
+    args = parser.parse_args(argv)
+    for path in args.metrics:
+        try:
+            with open(path) as f:
+                metrics = json.load(f)
+        except (OSError, ValueError) as err:
+            print(f"results_tables: {path}: {err}", file=sys.stderr)
+            return 1
+        print(f"### {metrics.get('config', path)}\n\n{tables(metrics)}\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
