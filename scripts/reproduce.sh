@@ -3,23 +3,41 @@
 # (100,000 images each), train paper_cnn on each with the paper's recipe (100 epochs at 1e-3,
 # then up to 30 at 1e-4 stopped early on validation accuracy), evaluate on the test split, and
 # draw the comparison figures.
-#   bash scripts/reproduce.sh [WORK_DIR] [BEAM_WORKERS]
-# Expected time (measured rates, see README "Benchmarks"): on 2 CPU cores about 40 min to build
-# each config and about 4 h to train each (130 epochs x 80,000 images at ~760 images/s), so
-# about 18 h in all; with one GPU the training takes minutes per config and the builds dominate
-# (about 2.5 h on 2 cores, less with more Beam workers). Killed? Run it again: finished builds
-# are kept by TFDS and lens-fit resumes after the last finished epoch.
+#   bash scripts/reproduce.sh [WORK_DIR]
+# Extra lens-fit arguments go in FIT_ARGS, e.g. FIT_ARGS="--cpu_replicas 2" on a CPU machine
+# (2 replicas x 64 = 128 images a step, closer to the paper's 64 per GPU on several GPUs).
+#
+# Builds run without Beam, one process per config and two configs at a time: on one machine
+# Beam's FnApiRunner (multi_processing) silently dropped whole shards of a 2 GB training split
+# (62,132 of 80,000 examples written; the builder now refuses such a build).
+#
+# Expected time, from measured rates (README "Benchmarks", docs/RESULTS.md): on 2 CPU cores
+# about 25 min to build each config on one core, so about 50 min for the four; training at about
+# 2,500 images/s on 2 CPU replicas, 130 epochs x 80,000 images is about 70 min per config, about
+# 5 h in all. With one GPU the training takes minutes per config and the builds dominate.
+# Killed? Run it again: finished builds are kept by TFDS (an unfinished one restarts) and
+# lens-fit resumes after the last finished epoch.
 set -euo pipefail
 work=${1:-reproduction}
-workers=${2:-2}
 cd "$(dirname "$0")/.."
-beam="--beam_pipeline_options=runner=FnApiRunner,direct_running_mode=multi_processing,direct_num_workers=$workers"
-configs="nsub_p01 nsub_p33 single_p10_l010 anywhere_p01"
-for c in $configs; do
-  echo "== $c: build"
-  tfds build lens_tfds/substructure --config "$c" --data_dir "$work/data" "$beam"
-  echo "== $c: fit"
-  lens-fit --config "$c" --data_dir "$work/data" --model paper_cnn --out "$work/runs/$c"
+mkdir -p "$work/logs"
+
+build() {
+  echo "== $1: build ($(date))"
+  tfds build lens_tfds/substructure --config "$1" --data_dir "$work/data" > "$work/logs/build_$1.log" 2>&1
+}
+
+build nsub_p01 & a=$!
+build nsub_p33 & b=$!
+wait "$a"; wait "$b"
+build single_p10_l010 & a=$!
+build anywhere_p01 & b=$!
+wait "$a"; wait "$b"
+
+for c in nsub_p01 nsub_p33 single_p10_l010 anywhere_p01; do
+  echo "== $c: fit ($(date))"
+  # shellcheck disable=SC2086
+  lens-fit --config "$c" --data_dir "$work/data" --model paper_cnn --out "$work/runs/$c" ${FIT_ARGS:-}
   echo "== $c: evaluate"
   lens-evaluate --config "$c" --data_dir "$work/data" --model_dir "$work/runs/$c" --split test --out "$work/eval/$c"
 done
