@@ -1,0 +1,46 @@
+"""The network shipped in the package: present, complete, and used by the tools out of the box."""
+import json
+
+import numpy as np
+import pytest
+
+import lens_tfds
+from training import evaluate, predict, runs
+
+
+@pytest.fixture(scope="module")
+def shipped():
+    run = runs.shipped_dir()
+    if not (run / runs.MODEL_FILE).is_file():
+        pytest.fail(f"no network shipped at {run}: the package must carry the nsub_p01 network")
+    return run
+
+
+def test_shipped_run_is_complete_and_its_calibration_belongs_to_it(shipped):
+    assert runs.run_config(shipped) == "nsub_p01"
+    model = runs.load_model(shipped)
+    assert sum(int(np.prod(w.shape)) for w in model.trainable_weights) == 195_103
+    calibration = json.loads((shipped / "calibration.json").read_text())
+    assert calibration["model_sha256"] == runs.model_digest(shipped)
+    assert 0.1 < calibration["temperature"] < 10
+    metrics = json.loads((shipped / "metrics.json").read_text())
+    assert metrics["config"] == "nsub_p01" and metrics["split"] == "test"
+    assert [b["m_low"] for b in metrics["substructure_bins"]] == [1e8, 5e8, 1e9, 5e9, 1e10, 5e10]
+
+
+def test_lens_predict_without_model_dir_uses_the_shipped_network(shipped, tmp_path, capsys):
+    images = np.stack([lens_tfds.generate_example("nsub_p01", "test", i)["image"][..., 0] for i in range(4)])
+    np.save(tmp_path / "four.npy", images)
+    assert predict.main([str(tmp_path / "four.npy")]) == 0
+    captured = capsys.readouterr()
+    assert "using the shipped nsub_p01 network" in captured.err
+    p = [float(line.split("\t")[2]) for line in captured.out.splitlines()]
+    assert len(p) == 4 and all(0.0 <= v <= 1.0 for v in p)
+    # the same numbers as the network itself, through the stored temperature
+    t = json.loads((shipped / "calibration.json").read_text())["temperature"]
+    expected = predict.predict_probabilities(runs.load_model(shipped), images[..., None], t)
+    np.testing.assert_allclose(p, expected, atol=1e-4)
+
+
+def test_lens_evaluate_parser_defaults_to_the_shipped_network(shipped):
+    assert evaluate._parser().parse_args([]).model_dir is None
