@@ -107,3 +107,19 @@ def test_units_counts_per_pixel():
     from lenstronomy.LightModel.Profiles.sersic import SersicElliptic
     total = SersicElliptic().total_flux(amp=1.0, R_sersic=0.3, n_sersic=1.0, e1=0.0, e2=0.0)
     np.testing.assert_allclose(img.sum(), total, rtol=1e-3)
+
+
+def test_catmull_rom_field_reproduces_quadratics():
+    """The light field's interpolation (the same inline code the ray tracer calls) is exact
+    for a quadratic field away from the grid edge, and the field grid may be coarser than the pixels."""
+    from lens_tfds import raytrace
+    x0, d, m = -2.5, 0.13, 40
+    g = x0 + d * np.arange(m)
+    gx, gy = np.meshgrid(g, g)
+    f = lambda x, y: 0.3 + 0.02 * x - 0.05 * y + 0.01 * x * x - 0.03 * x * y + 0.02 * y * y  # noqa: E731
+    rng = np.random.default_rng(3)
+    x, y = rng.uniform(x0 + 2 * d, x0 + (m - 3) * d, (2, 500))
+    ax, ay = np.zeros(500), np.zeros(500)
+    raytrace.catmull_rom(f(gx, gy), 2 * f(gx, gy), x0, d, x, y, ax, ay)
+    np.testing.assert_allclose(ax, f(x, y), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(ay, 2 * f(x, y), rtol=0, atol=1e-12)
