@@ -7,11 +7,12 @@ pixel area.
 
 The fast path (`render`) makes the same physics as lenstronomy's `ImageModel` at supersampling
 8 with the PSF on the supersampled grid (the converged render), but
-- supersamples adaptively: every pixel at 2 x 2 rays, then 4 x 4 and 8 x 8 only where an error
-  estimate asks for it (`Numerics`);
-- sums the NFW deflections of the heavy subhalos in one compiled loop (`nfw_deflection`, checked
-  against lenstronomy's `NFW`) and interpolates the field of the light ones from pixel centres;
-- shares the SIE deflections of the rays between an example's macro-only twin and its image;
+- supersamples adaptively: every pixel at its centre first, then 2 x 2, 4 x 4 and 8 x 8 rays
+  only where an error estimate asks for it (`Numerics`);
+- traces each ray through the SIE, the sheet and the heavy subhalos in one compiled pass and
+  evaluates the Sersic clumps with numpy (`lens_tfds.raytrace`, each formula checked against
+  lenstronomy), and interpolates the field of the light subhalos from a coarse grid of nodes;
+- keeps the last macro-only twin, which the light field's region and the example both need;
 - applies the PSF and the pixel mean as a linear map: the first level through one separable
   matrix product, each refined pixel through a small local block.
 """
@@ -41,10 +42,11 @@ class Numerics:
 
     levels: supersampling factors. Every pixel is sampled at levels[0] x levels[0] rays; a pixel
         moves up one level while its mean changes by more than `tolerance` x the brightest
-        pixel (from the first level to the second, the spread of its rays stands in for that
-        change). The PSF acts on the grid of the last level.
+        pixel. From the first level to the second an estimate stands in for that change: the
+        midpoint rule's error (Laplacian / 24) for one ray a pixel, the spread of the rays for
+        more. The PSF acts on the grid of the last level.
     light_mass: subhalos below this mass (M_sun), except the most massive, deflect through a
-        field computed at pixel centres near the arcs and interpolated (Catmull-Rom) to the rays.
+        field computed on nodes near the arcs and interpolated (Catmull-Rom) to the rays.
     field_step: spacing of the light field's nodes, in pixels.
     region_threshold: the light field is kept where the macro-only image exceeds this fraction of
         its maximum, grown by `region_grow` pixels; elsewhere there is no light to deflect.
