@@ -162,14 +162,18 @@ def catmull_rom(fx, fy, x0, d, x, y, ax, ay):
         ay[k] += sy
 
 
+@numba.njit(cache=True, inline="always")
+def _lens_deflection(x, y, sie, halos):
+    sx, sy = _sie_deflection(x, y, sie)
+    hx, hy = _nfw_deflection(x, y, halos)
+    return sx + hx, sy + hy
+
+
 @numba.njit(cache=True)
 def deflect(x, y, sie, halos, ax, ay):
     """Deflection (arcsec) of the SIE and sheet (`sie_params`) plus the halos, written to ax, ay."""
     for i in range(x.shape[0]):
-        sx, sy = _sie_deflection(x[i], y[i], sie)
-        hx, hy = _nfw_deflection(x[i], y[i], halos)
-        ax[i] = sx + hx
-        ay[i] = sy + hy
+        ax[i], ay[i] = _lens_deflection(x[i], y[i], sie, halos)
 
 
 @numba.njit(cache=True)
@@ -195,10 +199,7 @@ def trace_pixels(pixels, s, n, x0, d, sie, halos, fx, fy, fd, field_on, bx, by):
             y = cy + ((a + 0.5) / s - 0.5) * d
             for b in range(s):
                 x = cx + ((b + 0.5) / s - 0.5) * d
-                ax, ay = _sie_deflection(x, y, sie)
-                hx, hy = _nfw_deflection(x, y, halos)
-                ax += hx
-                ay += hy
+                ax, ay = _lens_deflection(x, y, sie, halos)
                 if on:
                     lx, ly = _catmull_rom(fx, fy, x0, fd, x, y, wu, wv)
                     ax += lx

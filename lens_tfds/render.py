@@ -117,8 +117,7 @@ def surface_brightness(bx, by, source: dict):
 class _Grid:
     n: int
     dpix: float
-    offsets: dict  # level -> (s*s, 2) offsets (arcsec) of the rays inside a pixel
-    centres: np.ndarray  # (n*n, 2) pixel centres (arcsec), row-major
+    x0: float  # centre (arcsec) of pixel [0, 0] in x and in y; the ray tracer places the rays
     blur_low: np.ndarray  # (n, n*low): PSF and pixel mean of an image sampled at the first level
     blur_local: np.ndarray  # (2w+1, top): one top-level pixel block -> the 2w+1 pixels it reaches
     reach: int  # w, in pixels
@@ -142,13 +141,6 @@ def _psf_bin_matrix(n: int, dpix: float, s: int, fwhm: float) -> np.ndarray:
 
 @functools.lru_cache(maxsize=8)
 def _grid(n: int, dpix: float, fwhm: float, numerics: Numerics) -> _Grid:
-    offsets = {}
-    for s in numerics.levels:
-        off = (np.arange(s) + 0.5) / s * dpix - dpix / 2
-        ox, oy = np.meshgrid(off, off)
-        offsets[s] = np.stack([ox.ravel(), oy.ravel()], axis=1)
-    c = -(n - 1) / 2 * dpix + dpix * np.arange(n)
-    px, py = np.meshgrid(c, c)
     low, top = numerics.levels[0], numerics.levels[-1]
     blur = _psf_bin_matrix(n, dpix, top, fwhm)
     # The map is translation invariant: the column block of the centre pixel, cut to the rows it
@@ -159,7 +151,7 @@ def _grid(n: int, dpix: float, fwhm: float, numerics: Numerics) -> _Grid:
     reach = int(max(centre - rows.min(), rows.max() - centre))
     blur_local = blur[centre - reach:centre + reach + 1, centre * top:(centre + 1) * top]
     blur_low = blur.reshape(n, n * low, top // low).sum(axis=2)
-    return _Grid(n, dpix, offsets, np.stack([px.ravel(), py.ravel()], axis=1), blur_low, blur_local, reach)
+    return _Grid(n, dpix, float(-(n - 1) / 2 * dpix), blur_low, blur_local, reach)
 
 
 _TWIN_CACHE: list = []  # one entry: (key, macro-only image) of the last lens and source rendered
@@ -191,7 +183,7 @@ def _light_field(grid: _Grid, light: dict, region: np.ndarray, step: int):
     coarse[i // step, j // step] = True
     nodes = np.flatnonzero(ndimage.binary_dilation(coarse, np.ones((3, 3), bool), iterations=2))
     ni, nj = np.divmod(nodes, m)
-    x0, d = grid.centres[0, 0], grid.dpix * step
+    x0, d = grid.x0, grid.dpix * step
     fx, fy = np.zeros(m * m), np.zeros(m * m)
     fx[nodes], fy[nodes] = nfw_deflection(x0 + nj * d, x0 + ni * d, light["x"], light["y"], light["Rs"],
                                           light["alpha_Rs"])
@@ -237,11 +229,10 @@ def render(config: VariantConfig, lens: dict, subhalos: dict | None, source: dic
         fx, fy = _light_field(grid, light, region, numerics.field_step)
     sie, src = raytrace.sie_params(lens), raytrace.sersic_params(source)
     halos = _halos(heavy)
-    x0 = float(grid.centres[0, 0])
 
     def brightness(s, pixels):
         bx, by = np.empty((len(pixels), s * s)), np.empty((len(pixels), s * s))
-        raytrace.trace_pixels(pixels, s, n, x0, grid.dpix, sie, halos, fx, fy, grid.dpix * numerics.field_step,
+        raytrace.trace_pixels(pixels, s, n, grid.x0, grid.dpix, sie, halos, fx, fy, grid.dpix * numerics.field_step,
                               region, bx, by)
         return raytrace.sersic(bx, by, src)
 
