@@ -4,7 +4,7 @@
 
 Per population it prints the cost of one example as the builder makes it
 (`lens_tfds.generate_example`, one process), of rendering only its noiseless image with the
-datasets' renderer (twin included where the light field needs it), and of rendering the same
+datasets' renderer (its subhalo field included), and of rendering the same
 truth through the plain lenstronomy path at supersampling 2 (one NFW entry per subhalo, PSF on
 the pixel grid), the two speed-ups, and the error of each against the converged render
 (lenstronomy at supersampling 8, PSF on the fine grid) in units of the image's 1%-noise sigma
@@ -43,7 +43,7 @@ def compare(config_name: str, n: int) -> dict:
         t0 = time.perf_counter()
         ex = lens_tfds.generate_example(config_name, "train", i)
         ours.append(time.perf_counter() - t0)
-        render._TWIN_CACHE.clear()  # the light field's region needs the twin: count it
+        render._FIELD_CACHE.clear()  # count the subhalo field in the render-only time
         t0 = time.perf_counter()
         lens_tfds.render_noiseless(ex)
         render_only.append(time.perf_counter() - t0)

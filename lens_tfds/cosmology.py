@@ -20,14 +20,23 @@ def arcsec_per_kpc(z: float) -> float:
     return float(Planck15.arcsec_per_kpc_proper(z).value)
 
 
+@functools.lru_cache(maxsize=None)
+def _nfw_unit_angles(concentration: float, z_lens: float, z_source: float) -> tuple[float, float]:
+    return tuple(float(v) for v in lens_cosmo(z_lens, z_source).nfw_physical2angle(1.0, concentration))
+
+
 def nfw_angles(mass, concentration: float, z_lens: float, z_source: float):
     """lenstronomy NFW parameters of M200 masses (M_sun).
 
     Returns (Rs, alpha_Rs): scale radius and deflection at Rs, both arcsec, arrays like `mass`.
+    At fixed concentration r200, hence Rs, grows as M^(1/3) and alpha_Rs as rho0 Rs^2, so
+    lenstronomy's `nfw_physical2angle` of 1 M_sun, scaled, is its value for any mass (to
+    rounding); calling it per catalog cost 0.2 ms of astropy distances.
     """
     mass = np.asarray(mass, dtype=np.float64)
-    rs, alpha_rs = lens_cosmo(z_lens, z_source).nfw_physical2angle(mass, concentration)
-    return np.broadcast_to(rs, mass.shape).astype(np.float64), np.broadcast_to(alpha_rs, mass.shape).astype(np.float64)
+    rs1, alpha1 = _nfw_unit_angles(float(concentration), float(z_lens), float(z_source))
+    scale = np.cbrt(mass)
+    return rs1 * scale, alpha1 * scale**2
 
 
 def sigma_crit_arcsec2(z_lens: float, z_source: float) -> float:

@@ -77,8 +77,9 @@ def generate_from_seed(config: VariantConfig, seed: int) -> dict:
                 x[0], y[0] = pos
             x, y = x.astype(np.float32).astype(np.float64), y.astype(np.float32).astype(np.float64)
             subs = subhalo_lens_params(config, masses, x, y)
-            lens["kappa_sheet"] = float(np.float32(-sheet.mean_subhalo_convergence(subs, config.fov)))
-            theta_sub = sheet.einstein_radius_near(lens, subs, theta_twin, config.pixel_scale)
+            deflector = render.subhalo_field(config, subs)  # the subhalos as the renderer deflects
+            lens["kappa_sheet"] = float(np.float32(-sheet.mean_subhalo_convergence(deflector, config.fov)))
+            theta_sub = sheet.einstein_radius_near(lens, deflector, theta_twin, config.pixel_scale)
             if np.isfinite(theta_sub):
                 lens["theta_E_eff"] = theta_sub
                 break

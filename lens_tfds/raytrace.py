@@ -81,11 +81,16 @@ def _sie_deflection(x, y, p):
 
 @numba.njit(cache=True, inline="always")
 def _nfw_g_over_u2(u):
+    # lenstronomy's g(u) over u^2. Near u = 1 its arccos(1/u) / sqrt(u^2 - 1) loses its digits
+    # to the rounding of 1/u (9% at u = 1 + 2e-16); arctan(w) / w is exact there but slower.
     if u < 1.0:
-        w = np.sqrt(1.0 - u * u)  # arccosh(1/u) = log((1 + w) / u)
+        w = np.sqrt(1.0 - u * u)  # arccosh(1/u) = log((1 + w) / u), well conditioned
         g = np.log(u / 2.0) + np.log((1.0 + w) / u) / w
-    elif u > 1.0:
+    elif u > 1.001:
         g = np.log(u / 2.0) + np.arccos(1.0 / u) / np.sqrt(u * u - 1.0)
+    elif u > 1.0:
+        w = np.sqrt(u * u - 1.0)
+        g = np.log(u / 2.0) + np.arctan(w) / w
     else:
         g = 1.0 + np.log(0.5)
     return g / (u * u)
@@ -177,13 +182,78 @@ def deflect(x, y, sie, halos, ax, ay):
 
 
 @numba.njit(cache=True)
-def trace_pixels(pixels, s, n, x0, d, sie, halos, fx, fy, fd, field_on, bx, by):
+def trace_centres(n, x0, d, sie, halos, fx, fy, fo, fd, sx, sy, bx, by):
+    """Deflections at the pixel centres. sx, sy ((n + 4) squared, the grid padded by two pixels)
+    get the smooth deflection: SIE + sheet, plus the field (fx, fy) sampled on nodes fd apart
+    from (fo, fo) (none if empty); bx, by (n * n) the source-plane positions (arcsec) of the
+    n * n centres, which also feel the halos. x0, d: centre of pixel 0 and pixel size.
+    """
+    wu = np.empty(4)
+    wv = np.empty(4)
+    use_field = fx.shape[0] > 0
+    for i in range(-2, n + 2):
+        y = x0 + i * d
+        for j in range(-2, n + 2):
+            x = x0 + j * d
+            ax, ay = _sie_deflection(x, y, sie)
+            inside = 0 <= i < n and 0 <= j < n
+            if use_field:
+                lx, ly = _catmull_rom(fx, fy, fo, fd, x, y, wu, wv)
+                ax += lx
+                ay += ly
+            sx[i + 2, j + 2] = ax
+            sy[i + 2, j + 2] = ay
+            if inside:
+                hx, hy = _nfw_deflection(x, y, halos)
+                bx[i * n + j] = x - ax - hx
+                by[i * n + j] = y - ay - hy
+
+
+@numba.njit(cache=True, inline="always")
+def _cubic(f, i, j, d):
+    """Taylor coefficients to third order of the field sampled at pixel centres, at f[i, j], from
+    the 5 x 5 samples around it: (f, f_x, f_y, f_xx / 2, f_xy, f_yy / 2, f_xxx / 6, f_xxy / 2,
+    f_xyy / 2, f_yyy / 6). First and second derivatives are fourth-order central differences,
+    third derivatives second order, so the model errs by O(d^4) over the pixel (x along j)."""
+    c = f[i, j]
+    xm2, xm1, xp1, xp2 = f[i, j - 2], f[i, j - 1], f[i, j + 1], f[i, j + 2]
+    ym2, ym1, yp1, yp2 = f[i - 2, j], f[i - 1, j], f[i + 1, j], f[i + 2, j]
+    fx = (xm2 - 8 * xm1 + 8 * xp1 - xp2) / (12 * d)
+    fy = (ym2 - 8 * ym1 + 8 * yp1 - yp2) / (12 * d)
+    fxx = (-xm2 + 16 * xm1 - 30 * c + 16 * xp1 - xp2) / (12 * d * d)
+    fyy = (-ym2 + 16 * ym1 - 30 * c + 16 * yp1 - yp2) / (12 * d * d)
+    fxxx = (-xm2 + 2 * xm1 - 2 * xp1 + xp2) / (2 * d**3)
+    fyyy = (-ym2 + 2 * ym1 - 2 * yp1 + yp2) / (2 * d**3)
+    w = (1.0, -8.0, 0.0, 8.0, -1.0)
+    fxy = 0.0
+    for a in range(5):
+        for b in range(5):
+            if a != 2 and b != 2:
+                fxy += w[a] * w[b] * f[i - 2 + a, j - 2 + b]
+    fxy /= 144 * d * d
+    # f_xxy: [1, -2, 1] in x times [-1, 0, 1] / 2 in y
+    fxxy = ((f[i + 1, j - 1] - 2 * f[i + 1, j] + f[i + 1, j + 1])
+            - (f[i - 1, j - 1] - 2 * f[i - 1, j] + f[i - 1, j + 1])) / (2 * d**3)
+    fxyy = ((f[i - 1, j + 1] - 2 * f[i, j + 1] + f[i + 1, j + 1])
+            - (f[i - 1, j - 1] - 2 * f[i, j - 1] + f[i + 1, j - 1])) / (2 * d**3)
+    return c, fx, fy, fxx / 2, fxy, fyy / 2, fxxx / 6, fxxy / 2, fxyy / 2, fyyy / 6
+
+
+@numba.njit(cache=True, inline="always")
+def _eval_cubic(k, u, v):
+    return k[0] + u * (k[1] + u * (k[3] + u * k[6] + v * k[7]) + v * (k[4] + v * k[8])) + v * (
+        k[2] + v * (k[5] + v * k[9]))
+
+
+@numba.njit(cache=True)
+def trace_pixels(pixels, s, n, x0, d, sie, halos, fx, fy, fo, fd, sx, sy, exact, bx, by):
     """Source-plane positions (arcsec) of the s x s rays of each flat pixel index, written to
     bx, by (len(pixels), s*s), rays row-major inside the pixel (x along the row).
 
-    The deflection is SIE + sheet + halos, plus the field (fx, fy), sampled on a grid of spacing
-    fd from the centre of pixel 0, interpolated to the rays of pixels with field_on set; x0 and d
-    are the centre of pixel 0 and the pixel size (arcsec).
+    The halos deflect every ray exactly. The smooth part (SIE, sheet and field) comes from the
+    cubic Taylor model of the pixel-centre samples sx, sy of `trace_centres` about each pixel
+    centre, except in pixels with `exact` set (near the SIE centre, where it is not smooth),
+    which evaluate it as `trace_centres` does.
     """
     wu = np.empty(4)
     wv = np.empty(4)
@@ -194,16 +264,27 @@ def trace_pixels(pixels, s, n, x0, d, sie, halos, fx, fy, fd, field_on, bx, by):
         j = p - i * n
         cx = x0 + j * d
         cy = x0 + i * d
-        on = use_field and field_on[p]
+        direct = exact[p]
+        kx = _cubic(sx, i + 2, j + 2, d)
+        ky = _cubic(sy, i + 2, j + 2, d)
         for a in range(s):
-            y = cy + ((a + 0.5) / s - 0.5) * d
+            v = ((a + 0.5) / s - 0.5) * d
+            y = cy + v
             for b in range(s):
-                x = cx + ((b + 0.5) / s - 0.5) * d
-                ax, ay = _lens_deflection(x, y, sie, halos)
-                if on:
-                    lx, ly = _catmull_rom(fx, fy, x0, fd, x, y, wu, wv)
+                u = ((b + 0.5) / s - 0.5) * d
+                x = cx + u
+                ax, ay = _nfw_deflection(x, y, halos)
+                if direct:
+                    lx, ly = _sie_deflection(x, y, sie)
                     ax += lx
                     ay += ly
+                    if use_field:
+                        lx, ly = _catmull_rom(fx, fy, fo, fd, x, y, wu, wv)
+                        ax += lx
+                        ay += ly
+                else:
+                    ax += _eval_cubic(kx, u, v)
+                    ay += _eval_cubic(ky, u, v)
                 bx[k, a * s + b] = x - ax
                 by[k, a * s + b] = y - ay
 

@@ -9,10 +9,11 @@ The fast path (`render`) makes the same physics as lenstronomy's `ImageModel` at
 8 with the PSF on the supersampled grid (the converged render), but
 - supersamples adaptively: every pixel at its centre first, then 2 x 2, 4 x 4 and 8 x 8 rays
   only where an error estimate asks for it (`Numerics`);
-- traces each ray through the SIE, the sheet and the heavy subhalos in one compiled pass and
-  evaluates the Sersic clumps with numpy (`lens_tfds.raytrace`, each formula checked against
-  lenstronomy), and interpolates the field of the light subhalos from a coarse grid of nodes;
-- keeps the last macro-only twin, which the light field's region and the example both need;
+- traces the pixel centres through the SIE, the sheet and the heavy subhalos in one compiled
+  pass, with the light subhalos' field interpolated from coarse nodes (`lens_tfds.field`);
+  the rays of refined pixels take the smooth part of that deflection from its cubic
+  Taylor model on the neighbouring centres and only the heavy subhalos per ray; the Sersic clumps are
+  evaluated with numpy (`lens_tfds.raytrace`, each formula checked against lenstronomy);
 - applies the PSF and the pixel mean as a linear map: the first level through one separable
   matrix product, each refined pixel through a small local block.
 """
@@ -21,6 +22,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 
+import numba
 import numpy as np
 from lenstronomy.Data.imaging_data import ImageData
 from lenstronomy.Data.psf import PSF
@@ -28,9 +30,8 @@ from lenstronomy.ImSim.image_model import ImageModel
 from lenstronomy.LensModel.lens_model import LensModel
 from lenstronomy.LightModel.light_model import LightModel
 from lenstronomy.Util import kernel_util, util
-from scipy import ndimage
 
-from lens_tfds import raytrace
+from lens_tfds import field, raytrace
 from lens_tfds.config import VariantConfig
 
 PSF_TRUNCATION = 5.0  # in PSF sigmas, lenstronomy's default
@@ -40,28 +41,27 @@ PSF_TRUNCATION = 5.0  # in PSF sigmas, lenstronomy's default
 class Numerics:
     """Settings of the fast renderer.
 
-    levels: supersampling factors. Every pixel is sampled at levels[0] x levels[0] rays; a pixel
+    levels: supersampling factors, the first 1. Every pixel is sampled at its centre; a pixel
         moves up one level while its mean changes by more than `tolerance` x the brightest
         pixel. From the first level to the second an estimate stands in for that change: the
-        midpoint rule's error (Laplacian / 24) for one ray a pixel, the spread of the rays for
-        more. The PSF acts on the grid of the last level.
+        midpoint rule's error (Laplacian / 24). The PSF acts on the grid of the last level.
+    exact_radius: the rays of refined pixels take the smooth deflection (SIE, sheet, light
+        field) from its cubic Taylor model on the 5 x 5 pixel centres around them, except within
+        this many pixels of the SIE centre, where it is not smooth and is evaluated per ray.
     light_mass: subhalos below this mass (M_sun), except the most massive, deflect through a
-        field computed on nodes near the arcs and interpolated (Catmull-Rom) to the rays.
+        field computed on nodes over the field of view and interpolated (`lens_tfds.field`).
     field_step: spacing of the light field's nodes, in pixels.
-    region_threshold: the light field is kept where the macro-only image exceeds this fraction of
-        its maximum, grown by `region_grow` pixels; elsewhere there is no light to deflect.
     """
 
     levels: tuple[int, ...] = (1, 2, 4, 8)
     tolerance: float = 2e-4
     light_mass: float = 1e8
-    region_threshold: float = 1e-3
-    region_grow: int = 2
-    field_step: int = 2
+    field_step: int = 4
+    exact_radius: float = 8.0
 
     def __post_init__(self):
-        if any(b % a for a, b in zip(self.levels, self.levels[1:])) or self.levels[0] < 1:
-            raise ValueError(f"each supersampling level must divide the next, got {self.levels}")
+        if any(b % a for a, b in zip(self.levels, self.levels[1:])) or self.levels[0] != 1:
+            raise ValueError(f"supersampling levels must start at 1 and each divide the next, got {self.levels}")
 
 
 DEFAULT_NUMERICS = Numerics()
@@ -92,18 +92,39 @@ def _halos(subhalos: dict | None) -> np.ndarray:
     return raytrace.nfw_params(subhalos["x"], subhalos["y"], subhalos["Rs"], subhalos["alpha_Rs"])
 
 
-def deflection(x, y, lens: dict, subhalos: dict | None):
+def deflection(x, y, lens: dict, subhalos: dict | field.SubhaloField | None):
     """Total deflection (arcsec) at (x, y): SIE, the mass sheet and the subhalos.
 
-    lens: SIE keys and `kappa_sheet`. subhalos: arrays `x`, `y`, `Rs`, `alpha_Rs` (or None).
+    lens: SIE keys and `kappa_sheet`. subhalos: arrays `x`, `y`, `Rs`, `alpha_Rs`, each halo
+    summed exactly; or their `SubhaloField` (`subhalo_field`), as the renderer deflects; or None.
     Returns (alpha_x, alpha_y) shaped like x.
     """
     x = np.asarray(x, dtype=np.float64)
     xf = np.ascontiguousarray(x.ravel())
     yf = np.ascontiguousarray(np.broadcast_to(np.asarray(y, dtype=np.float64), x.shape).ravel())
     ax, ay = np.empty_like(xf), np.empty_like(xf)
-    raytrace.deflect(xf, yf, raytrace.sie_params(lens), _halos(subhalos), ax, ay)
+    if isinstance(subhalos, field.SubhaloField):
+        raytrace.deflect(xf, yf, raytrace.sie_params(lens), _NO_HALOS, ax, ay)
+        sx, sy = field.deflection(xf, yf, subhalos)
+        ax, ay = ax + sx, ay + sy
+    else:
+        raytrace.deflect(xf, yf, raytrace.sie_params(lens), _halos(subhalos), ax, ay)
     return ax.reshape(x.shape), ay.reshape(x.shape)
+
+
+_FIELD_CACHE: list = []  # one entry: (key, SubhaloField) of the last catalog
+
+
+def subhalo_field(config: VariantConfig, subhalos: dict, numerics: Numerics = DEFAULT_NUMERICS) -> field.SubhaloField:
+    """The `SubhaloField` the renderer deflects with, for a catalog with `x`, `y`, `Rs`,
+    `alpha_Rs` (arcsec) and `mass` (M_sun). The last one is kept: the sheet, the Einstein radius
+    and the image of one catalog share it."""
+    key = (config.fov, config.pixel_scale, numerics.light_mass, numerics.field_step) + tuple(
+        np.asarray(subhalos.get(k, ()), np.float64).tobytes() for k in ("x", "y", "Rs", "alpha_Rs", "mass"))
+    if not _FIELD_CACHE or _FIELD_CACHE[0][0] != key:
+        _FIELD_CACHE[:] = [(key, field.build(subhalos, config.fov / 2, numerics.field_step * config.pixel_scale,
+                                             numerics.light_mass))]
+    return _FIELD_CACHE[0][1]
 
 
 def surface_brightness(bx, by, source: dict):
@@ -118,9 +139,8 @@ class _Grid:
     n: int
     dpix: float
     x0: float  # centre (arcsec) of pixel [0, 0] in x and in y; the ray tracer places the rays
-    blur_low: np.ndarray  # (n, n*low): PSF and pixel mean of an image sampled at the first level
+    blur_low: np.ndarray  # (n, n): PSF and pixel mean of an image sampled at the pixel centres
     blur_local: np.ndarray  # (2w+1, top): one top-level pixel block -> the 2w+1 pixels it reaches
-    reach: int  # w, in pixels
 
 
 def _psf_bin_matrix(n: int, dpix: float, s: int, fwhm: float) -> np.ndarray:
@@ -141,67 +161,79 @@ def _psf_bin_matrix(n: int, dpix: float, s: int, fwhm: float) -> np.ndarray:
 
 @functools.lru_cache(maxsize=8)
 def _grid(n: int, dpix: float, fwhm: float, numerics: Numerics) -> _Grid:
-    low, top = numerics.levels[0], numerics.levels[-1]
+    top = numerics.levels[-1]
     blur = _psf_bin_matrix(n, dpix, top, fwhm)
     # The map is translation invariant: the column block of the centre pixel, cut to the rows it
-    # reaches, is every pixel's. A block sampled at `low` is the top-level block repeated.
+    # reaches, is every pixel's. A pixel sampled at its centre is the top-level block repeated.
     centre = n // 2
     cols = blur[:, centre * top:(centre + 1) * top]
     rows = np.flatnonzero(np.abs(cols).sum(axis=1) > 0)
     reach = int(max(centre - rows.min(), rows.max() - centre))
     blur_local = blur[centre - reach:centre + reach + 1, centre * top:(centre + 1) * top]
-    blur_low = blur.reshape(n, n * low, top // low).sum(axis=2)
-    return _Grid(n, dpix, float(-(n - 1) / 2 * dpix), blur_low, blur_local, reach)
+    return _Grid(n, dpix, float(-(n - 1) / 2 * dpix), blur.reshape(n, n, top).sum(axis=2), blur_local)
 
 
-_TWIN_CACHE: list = []  # one entry: (key, macro-only image) of the last lens and source rendered
-
-
-def _twin_key(grid: _Grid, lens: dict, source: dict):
-    return (id(grid),) + tuple(float(lens[k]) for k in ("theta_E", "e1", "e2", "center_x", "center_y")) + tuple(
-        np.asarray(source[k], np.float64).tobytes() for k in sorted(source))
-
-
-def _split_subhalos(subhalos: dict | None, light_mass: float):
-    """(heavy, light) catalogs: the most massive (element 0) and all above light_mass are heavy."""
-    if subhalos is None or not len(subhalos["x"]):
-        return None, None
-    mass = subhalos.get("mass")
-    heavy = np.ones(len(subhalos["x"]), bool) if mass is None else np.asarray(mass) >= light_mass
-    heavy[0] = True
-    pick = lambda m: {k: np.asarray(subhalos[k])[m] for k in ("x", "y", "Rs", "alpha_Rs")}  # noqa: E731
-    return pick(heavy), (pick(~heavy) if (~heavy).any() else None)
-
-
-def _light_field(grid: _Grid, light: dict, region: np.ndarray, step: int):
-    """Deflection (arcsec) of the light subhalos on the nodes of a grid of `step` pixels from
-    the centre of pixel 0 that the Catmull-Rom stencils of the `region` pixels reach; zero
-    elsewhere. Returns (fx, fy), each (ceil(n / step) + 2) squared."""
-    m = -(-grid.n // step) + 2
-    coarse = np.zeros((m, m), bool)
-    i, j = np.divmod(np.flatnonzero(region), grid.n)
-    coarse[i // step, j // step] = True
-    nodes = np.flatnonzero(ndimage.binary_dilation(coarse, np.ones((3, 3), bool), iterations=2))
-    ni, nj = np.divmod(nodes, m)
-    x0, d = grid.x0, grid.dpix * step
-    fx, fy = np.zeros(m * m), np.zeros(m * m)
-    fx[nodes], fy[nodes] = nfw_deflection(x0 + nj * d, x0 + ni * d, light["x"], light["y"], light["Rs"],
-                                          light["alpha_Rs"])
-    return fx.reshape(m, m), fy.reshape(m, m)
-
-
-def _laplacian(sb: np.ndarray) -> np.ndarray:
-    """5-point Laplacian (times the pixel area) of an image sampled at pixel centres."""
-    p = np.pad(sb, 1, mode="edge")
-    return p[:-2, 1:-1] + p[2:, 1:-1] + p[1:-1, :-2] + p[1:-1, 2:] - 4 * sb
-
-
+@numba.njit(cache=True)
 def _midpoint_error(sb: np.ndarray) -> np.ndarray:
     """Error estimate of pixel means taken from one ray per pixel: the midpoint rule misses
-    d^2/24 of the Laplacian, here at its largest over each pixel's neighbours so that a feature
-    between two centres flags both. (Adding that term back made the images worse: where it is
-    large the image is not smooth on the pixel scale.)"""
-    return ndimage.maximum_filter(np.abs(_laplacian(sb)) / 24, size=3, mode="nearest")
+    d^2/24 of the Laplacian (5-point, edges repeated), here at its largest over each pixel's
+    3 x 3 neighbours so that a feature between two centres flags both. (Adding that term back
+    made the images worse: where it is large the image is not smooth on the pixel scale.)"""
+    n0, n1 = sb.shape
+    lap = np.empty_like(sb)
+    for i in range(n0):
+        for j in range(n1):
+            lap[i, j] = abs(sb[max(i - 1, 0), j] + sb[min(i + 1, n0 - 1), j] + sb[i, max(j - 1, 0)]
+                            + sb[i, min(j + 1, n1 - 1)] - 4 * sb[i, j]) / 24
+    out = np.empty_like(sb)
+    for i in range(n0):
+        for j in range(n1):
+            m = 0.0
+            for a in range(max(i - 1, 0), min(i + 2, n0)):
+                for b in range(max(j - 1, 0), min(j + 2, n1)):
+                    m = max(m, lap[a, b])
+            out[i, j] = m
+    return out
+
+
+@numba.njit(cache=True)
+def _upsample_into(blocks, where, sb, s):
+    """blocks[where[k]] = the s x s rays sb[k] of a pixel, each repeated to the top level."""
+    top = blocks.shape[1]
+    r = top // s
+    for k in range(where.shape[0]):
+        for a in range(top):
+            for b in range(top):
+                blocks[where[k], a, b] = sb[k, (a // r) * s + b // r]
+
+
+@numba.njit(cache=True)
+def _add_refined(image, refined, blocks, first, k):
+    """Add to the (n, n) image, for each refined pixel, k (top-level block - its first-level
+    value) k^T: the change the refinement makes, spread over the pixels the PSF reaches."""
+    n = image.shape[0]
+    w = (k.shape[0] - 1) // 2
+    top = k.shape[1]
+    tmp = np.empty((k.shape[0], top))
+    for r in range(refined.shape[0]):
+        i0 = refined[r] // n - w
+        j0 = refined[r] % n - w
+        for a in range(k.shape[0]):
+            for c in range(top):
+                acc = 0.0
+                for b in range(top):
+                    acc += k[a, b] * (blocks[r, b, c] - first[r])
+                tmp[a, c] = acc
+        for a in range(k.shape[0]):
+            if not 0 <= i0 + a < n:
+                continue
+            for b in range(k.shape[0]):
+                if not 0 <= j0 + b < n:
+                    continue
+                acc = 0.0
+                for c in range(top):
+                    acc += tmp[a, c] * k[b, c]
+                image[i0 + a, j0 + b] += acc
 
 
 def render(config: VariantConfig, lens: dict, subhalos: dict | None, source: dict,
@@ -214,36 +246,32 @@ def render(config: VariantConfig, lens: dict, subhalos: dict | None, source: dic
     """
     n, levels = config.num_pixels, numerics.levels
     grid = _grid(n, config.pixel_scale, config.psf_fwhm, numerics)
-    heavy, light = _split_subhalos(subhalos, numerics.light_mass)
-    smooth = subhalos is None and not lens.get("kappa_sheet", 0.0)
-    key = _twin_key(grid, lens, source)
-    cached = _TWIN_CACHE[0][1] if _TWIN_CACHE and _TWIN_CACHE[0][0] == key else None
-    if smooth and cached is not None:
-        return cached.copy()
     fx = fy = np.zeros((0, 0))
-    region = np.zeros(n * n, bool)
-    if light is not None:
-        twin = cached if cached is not None else macro_image(config, lens, source, numerics)
-        region = twin > numerics.region_threshold * twin.max()
-        region = ndimage.binary_dilation(region, iterations=numerics.region_grow).ravel()
-        fx, fy = _light_field(grid, light, region, numerics.field_step)
+    halos, fo, fd = _NO_HALOS, 0.0, 1.0
+    if subhalos is not None and len(subhalos["x"]):
+        sub = subhalo_field(config, subhalos, numerics)
+        halos, fo, fd = sub.heavy, sub.origin, sub.spacing
+        if len(sub.light):
+            fx, fy = sub.fx, sub.fy
     sie, src = raytrace.sie_params(lens), raytrace.sersic_params(source)
-    halos = _halos(heavy)
+    smooth_x, smooth_y = np.empty((n + 4, n + 4)), np.empty((n + 4, n + 4))
+    bx, by = np.empty(n * n), np.empty(n * n)
+    raytrace.trace_centres(n, grid.x0, grid.dpix, sie, halos, fx, fy, fo, fd, smooth_x, smooth_y, bx, by)
+    centre = grid.x0 + grid.dpix * np.arange(n)
+    exact = (np.hypot(centre[None, :] - lens["center_x"], centre[:, None] - lens["center_y"])
+             <= numerics.exact_radius * grid.dpix).ravel()
 
     def brightness(s, pixels):
         bx, by = np.empty((len(pixels), s * s)), np.empty((len(pixels), s * s))
-        raytrace.trace_pixels(pixels, s, n, grid.x0, grid.dpix, sie, halos, fx, fy, grid.dpix * numerics.field_step,
-                              region, bx, by)
+        raytrace.trace_pixels(pixels, s, n, grid.x0, grid.dpix, sie, halos, fx, fy, fo, fd, smooth_x, smooth_y,
+                              exact, bx, by)
         return raytrace.sersic(bx, by, src)
 
-    low, top = levels[0], levels[-1]
-    pixels = np.arange(n * n)
-    sb0 = brightness(low, pixels)
-    change = _midpoint_error(sb0.reshape(n, n)).ravel() if low == 1 else sb0.max(axis=1) - sb0.min(axis=1)
-    low_image = sb0.reshape(n, n, low, low).transpose(0, 2, 1, 3).reshape(n * low, n * low)
-    image = grid.blur_low @ low_image @ grid.blur_low.T
-    up = lambda b, s: np.repeat(np.repeat(b.reshape(-1, s, s), top // s, 1), top // s, 2)  # noqa: E731
-    mean = sb0.mean(axis=1)
+    top = levels[-1]
+    sb0 = raytrace.sersic(bx, by, src)[:, None]
+    change = _midpoint_error(sb0.reshape(n, n)).ravel()
+    image = grid.blur_low @ sb0.reshape(n, n) @ grid.blur_low.T
+    mean = sb0[:, 0].copy()
     scale = numerics.tolerance * mean.max()
     # Each level refines a subset of the previous one, so the refined pixels are those of the
     # second level, and `where` points into them.
@@ -255,27 +283,14 @@ def render(config: VariantConfig, lens: dict, subhalos: dict | None, source: dic
         if not len(pixels):
             break
         sb = brightness(s, pixels)
-        blocks[where] = up(sb, s)
+        _upsample_into(blocks, where, sb, s)
         new_mean = sb.mean(axis=1)
         change = np.abs(new_mean - mean[pixels])
         mean[pixels] = new_mean
         keep = change > scale
         pixels, where = pixels[keep], where[keep]
-    if len(refined):
-        # Refined pixels add (their top-level block - their first-level block) through the
-        # local PSF-and-bin map, into an image padded by its reach.
-        k, w = grid.blur_local, grid.reach
-        delta = k @ ((blocks - up(sb0[refined], low)) @ k.T)
-        padded = np.zeros((n + 2 * w, n + 2 * w))
-        i, j = np.divmod(refined, n)
-        for a in range(2 * w + 1):  # refined pixels are distinct, so each shift adds without clashes
-            for b in range(2 * w + 1):
-                padded[i + a, j + b] += delta[:, a, b]
-        image = image + padded[w:w + n, w:w + n]
-    image = image * config.pixel_scale**2
-    if smooth:
-        _TWIN_CACHE[:] = [(key, image.copy())]
-    return image
+    _add_refined(image, refined, blocks, sb0[refined, 0], grid.blur_local)
+    return image * config.pixel_scale**2
 
 
 def macro_image(config: VariantConfig, lens: dict, source: dict,

@@ -12,7 +12,7 @@ import functools
 import numpy as np
 from scipy import optimize
 
-from lens_tfds import render
+from lens_tfds import field, render
 
 _EDGE_SEGMENTS = 16  # composite Gauss-Legendre along each edge of the field of view
 _EDGE_ORDER = 8
@@ -29,28 +29,35 @@ def _edge_rule(half: float):
     return t, w
 
 
-def mean_subhalo_convergence(subhalos: dict, fov: float) -> float:
+def mean_subhalo_convergence(subhalos: dict | field.SubhaloField, fov: float) -> float:
     """Mean convergence of the subhalos over the square field of view of side `fov` (arcsec).
 
-    The integral of kappa over the square is half the outward flux of the subhalo deflection
-    through its four edges.
+    subhalos: arrays `x`, `y`, `Rs`, `alpha_Rs` (each halo summed exactly), or the
+    `field.SubhaloField` the renderer deflects with. The integral of kappa over the square is
+    half the outward flux of the subhalo deflection through its four edges.
     """
-    if not len(subhalos["x"]):
+    if isinstance(subhalos, field.SubhaloField):
+        deflect = lambda x, y: field.deflection(x, y, subhalos)  # noqa: E731
+    elif len(subhalos["x"]):
+        deflect = lambda x, y: render.nfw_deflection(  # noqa: E731
+            x, y, subhalos["x"], subhalos["y"], subhalos["Rs"], subhalos["alpha_Rs"])
+    else:
         return 0.0
     half = fov / 2
     t, w = _edge_rule(half)
     ones = np.full_like(t, half)
     xs = np.concatenate([ones, -ones, t, t])
     ys = np.concatenate([t, t, ones, -ones])
-    ax, ay = render.nfw_deflection(xs, ys, subhalos["x"], subhalos["y"], subhalos["Rs"], subhalos["alpha_Rs"])
+    ax, ay = deflect(xs, ys)
     k = len(t)
     flux = (w @ ax[:k]) - (w @ ax[k:2 * k]) + (w @ ay[2 * k:3 * k]) - (w @ ay[3 * k:])
     return float(flux / 2 / fov**2)
 
 
-def mean_enclosed_convergence(radius, lens: dict, subhalos: dict | None):
+def mean_enclosed_convergence(radius, lens: dict, subhalos: dict | field.SubhaloField | None):
     """Mean convergence of the full lens inside circles of the given radii (arcsec) about the
-    lens centre: the azimuthal mean of the radial deflection divided by the radius."""
+    lens centre: the azimuthal mean of the radial deflection divided by the radius. subhalos as
+    `render.deflection` takes them."""
     radius = np.atleast_1d(np.asarray(radius, dtype=np.float64))
     phi = (np.arange(_RING_POINTS) + 0.5) * 2 * np.pi / _RING_POINTS
     cos, sin = np.cos(phi), np.sin(phi)
@@ -60,7 +67,7 @@ def mean_enclosed_convergence(radius, lens: dict, subhalos: dict | None):
     return (ax * cos + ay * sin).mean(axis=1) / radius
 
 
-def effective_einstein_radius(lens: dict, subhalos: dict | None, bracket=(0.2, 2.5),
+def effective_einstein_radius(lens: dict, subhalos: dict | field.SubhaloField | None, bracket=(0.2, 2.5),
                               xtol: float = 1e-6) -> float:
     """Radius (arcsec) about the lens centre where the mean enclosed convergence falls to 1;
     NaN if it does not fall to 1 inside `bracket`."""
@@ -82,7 +89,8 @@ def effective_einstein_radius(lens: dict, subhalos: dict | None, bracket=(0.2, 2
     return float(optimize.brentq(f, lo, hi, xtol=xtol))
 
 
-def einstein_radius_near(lens: dict, subhalos: dict | None, guess: float, tolerance: float) -> float:
+def einstein_radius_near(lens: dict, subhalos: dict | field.SubhaloField | None, guess: float,
+                         tolerance: float) -> float:
     """The effective Einstein radius if it lies within `tolerance` of `guess` (arcsec), else NaN.
 
     Two evaluations decide; the root is then found inside that narrow bracket, where the

@@ -15,13 +15,29 @@ def test_nfw_deflection_matches_lenstronomy():
     rs, alpha = cosmology.nfw_angles(mass, 15.0, 0.2, 0.6)
     cx, cy = rng.uniform(-2, 2, (2, 7))
     # include points exactly at u = 1 and very close to a centre
-    x[:2], y[:2] = cx[0] + rs[0], cy[0]
+    cx[0] = 0.0
+    x[:2], y[:2] = rs[0], cy[0]
     x[2], y[2] = cx[1] + 1e-9, cy[1]
     ax, ay = render.nfw_deflection(x, y, cx, cy, rs, alpha)
     lx = sum(NFW().derivatives(x.copy(), y.copy(), rs[i], alpha[i], cx[i], cy[i])[0] for i in range(7))
     ly = sum(NFW().derivatives(x.copy(), y.copy(), rs[i], alpha[i], cx[i], cy[i])[1] for i in range(7))
     np.testing.assert_allclose(ax, lx, rtol=1e-9, atol=1e-14)
     np.testing.assert_allclose(ay, ly, rtol=1e-9, atol=1e-14)
+
+
+def test_nfw_deflection_is_continuous_through_the_scale_radius():
+    """Across u = r / Rs = 1 the deflection is smooth. lenstronomy's arccos(1/u) form loses its
+    digits just above 1 (by 9% at u = 1 + 2e-16); ours must stay on the line through u = 1 +- 1e-4."""
+    rs, alpha = cosmology.nfw_angles(np.array([1e8]), 15.0, 0.2, 0.6)
+    u = 1 + np.array([-1e-4, -1e-9, -1e-15, 0.0, 2.2e-16, 1e-12, 1e-9, 1e-6, 1e-4])
+    ax, _ = render.nfw_deflection(u * rs[0], np.zeros_like(u), [0.0], [0.0], rs, alpha)
+    line = np.interp(u, u[[0, -1]], ax[[0, -1]])
+    np.testing.assert_allclose(ax, line, rtol=1e-7)
+    # and agrees with lenstronomy where lenstronomy is well conditioned
+    far = 1 + np.array([-1e-4, 1e-4, 2e-3])
+    lx = NFW().derivatives(far * rs[0], np.zeros(3), rs[0], alpha[0], 0.0, 0.0)[0]
+    np.testing.assert_allclose(render.nfw_deflection(far * rs[0], np.zeros(3), [0.0], [0.0], rs, alpha)[0], lx,
+                               rtol=1e-9)
 
 
 def test_compiled_deflection_matches_lenstronomy_lensmodel():
@@ -61,11 +77,13 @@ def test_sersic_matches_lenstronomy_lightmodel():
 
 
 def test_nfw_angles_match_lenscosmo_one_by_one():
-    masses = np.array([1e6, 1e8, 1e11])
-    rs, alpha = cosmology.nfw_angles(masses, 15.0, 0.2, 0.6)
-    lc = cosmology.lens_cosmo(0.2, 0.6)
-    for m, r, a in zip(masses, rs, alpha):
-        np.testing.assert_allclose((r, a), lc.nfw_physical2angle(m, 15.0), rtol=1e-12)
+    """The M^(1/3) and M^(2/3) scalings of Rs and alpha_Rs against lenstronomy at every mass."""
+    masses = np.concatenate([[1e6, 1e8, 1e11], 10 ** np.random.default_rng(5).uniform(5, 12, 20)])
+    for c, zl, zs in ((15.0, 0.2, 0.6), (8.0, 0.5, 2.0)):
+        rs, alpha = cosmology.nfw_angles(masses, c, zl, zs)
+        lc = cosmology.lens_cosmo(zl, zs)
+        for m, r, a in zip(masses, rs, alpha):
+            np.testing.assert_allclose((r, a), lc.nfw_physical2angle(m, c), rtol=1e-13)
 
 
 def test_host_mass_matches_numerical_sis_mass():

@@ -43,7 +43,7 @@ def check_split_sizes(sizes: dict[str, int], max_examples: int | None, written: 
 class Builder(tfds.core.GeneratorBasedBuilder):
     """Simulated strong-lens images, macro-only (label 0) and with subhalos (label 1)."""
 
-    VERSION = tfds.core.Version("1.2.0")
+    VERSION = tfds.core.Version("1.3.0")
     RELEASE_NOTES = {
         "1.0.0": "First release: the 12 variants of Diaz Rivero & Dvorkin (2019).",
         "1.1.0": "Faster renderer: supersampling 2 -> 4 -> 8 refined per pixel by an error estimate, "
@@ -54,6 +54,12 @@ class Builder(tfds.core.GeneratorBasedBuilder):
                  "light-subhalo field on nodes every 2 pixels; the macro-only Einstein radius in closed "
                  "form. Images change by about 0.03 of the 1%-noise sigma (RMS), still 0.03 from the "
                  "converged render.",
+        "1.3.0": "Refined rays take the smooth deflection (SIE, sheet, light subhalos) from a cubic "
+                 "Taylor model on the 5 x 5 pixel centres, beyond 8 pixels of the SIE centre; the "
+                 "light-subhalo field (below 1e8 M_sun) on nodes every 4 pixels over the whole field "
+                 "of view, which the sheet and the effective Einstein radius now also use; NFW "
+                 "scale radii by lenstronomy's M^(1/3) scaling; the NFW deflection well conditioned "
+                 "at r = Rs. Still about 0.03 of the 1%-noise sigma (RMS) from the converged render.",
     }
     BUILDER_CONFIGS = [
         SubstructureConfig(name=v.name, variant=v, description=(
