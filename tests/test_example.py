@@ -69,6 +69,23 @@ def test_effective_einstein_radius_matches_twin(singles):
         np.testing.assert_allclose(-ex["lens"]["kappa_sheet"], sheet.mean_subhalo_convergence(subs, 5.0), rtol=1e-5)
 
 
+def test_stored_sheet_and_einstein_radius_follow_from_the_stored_catalog():
+    """Hundreds of subhalos: the stored kappa_sheet and theta_E_eff are what the subhalo field of
+    the stored catalog gives (the builder's definition), within a pixel of the twin's radius."""
+    cfg = CONFIGS["fsub_p01"]
+    for index in (1, 3):
+        ex = lens_tfds.generate_example("fsub_p01", "train", index)
+        lens, subs, _ = example._truth(ex, cfg)
+        assert len(subs["x"]) > 100
+        deflector = render.subhalo_field(cfg, subs)
+        np.testing.assert_allclose(-ex["lens"]["kappa_sheet"], sheet.mean_subhalo_convergence(deflector, 5.0),
+                                   rtol=1e-6)
+        np.testing.assert_allclose(ex["lens"]["theta_E_eff"], sheet.effective_einstein_radius(lens, deflector),
+                                   atol=1e-5)
+        twin = sheet.effective_einstein_radius({k: v for k, v in lens.items() if k != "kappa_sheet"}, None)
+        assert abs(float(ex["lens"]["theta_E_eff"]) - twin) <= cfg.pixel_scale
+
+
 def test_delta_chi2_recomputed_from_truth(singles):
     cfg = CONFIGS["single_p01"]
     for ex in singles[1:12:2]:
