@@ -140,7 +140,7 @@ class _Grid:
     dpix: float
     x0: float  # centre (arcsec) of pixel [0, 0] in x and in y; the ray tracer places the rays
     blur_low: np.ndarray  # (n, n): PSF and pixel mean of an image sampled at the pixel centres
-    blur_local: np.ndarray  # (2w+1, top): one top-level pixel block -> the 2w+1 pixels it reaches
+    blur_local: dict  # level s -> (2w+1, s): one pixel's s x s rays -> the 2w+1 pixels it reaches
 
 
 def _psf_bin_matrix(n: int, dpix: float, s: int, fwhm: float) -> np.ndarray:
@@ -164,12 +164,14 @@ def _grid(n: int, dpix: float, fwhm: float, numerics: Numerics) -> _Grid:
     top = numerics.levels[-1]
     blur = _psf_bin_matrix(n, dpix, top, fwhm)
     # The map is translation invariant: the column block of the centre pixel, cut to the rows it
-    # reaches, is every pixel's. A pixel sampled at its centre is the top-level block repeated.
+    # reaches, is every pixel's.
     centre = n // 2
     cols = blur[:, centre * top:(centre + 1) * top]
     rows = np.flatnonzero(np.abs(cols).sum(axis=1) > 0)
     reach = int(max(centre - rows.min(), rows.max() - centre))
-    blur_local = blur[centre - reach:centre + reach + 1, centre * top:(centre + 1) * top]
+    local = blur[centre - reach:centre + reach + 1, centre * top:(centre + 1) * top]
+    # s x s rays stand for the top-level block with each ray repeated: sum the columns it covers
+    blur_local = {s: np.ascontiguousarray(local.reshape(len(local), s, top // s).sum(axis=2)) for s in numerics.levels}
     return _Grid(n, dpix, float(-(n - 1) / 2 * dpix), blur.reshape(n, n, top).sum(axis=2), blur_local)
 
 
@@ -197,32 +199,22 @@ def _midpoint_error(sb: np.ndarray) -> np.ndarray:
 
 
 @numba.njit(cache=True)
-def _upsample_into(blocks, where, sb, s):
-    """blocks[where[k]] = the s x s rays sb[k] of a pixel, each repeated to the top level."""
-    top = blocks.shape[1]
-    r = top // s
-    for k in range(where.shape[0]):
-        for a in range(top):
-            for b in range(top):
-                blocks[where[k], a, b] = sb[k, (a // r) * s + b // r]
-
-
-@numba.njit(cache=True)
-def _add_refined(image, refined, blocks, first, k):
-    """Add to the (n, n) image, for each refined pixel, k (top-level block - its first-level
-    value) k^T: the change the refinement makes, spread over the pixels the PSF reaches."""
+def _add_refined(image, pixels, sb, first, k):
+    """Add to the (n, n) image, for each pixel, k (its s x s rays sb - its first-level value)
+    k^T: the change its refinement makes, spread over the 2w+1 squared pixels the PSF reaches.
+    k: (2w+1, s), the local PSF-and-bin map of one pixel sampled at s x s."""
     n = image.shape[0]
     w = (k.shape[0] - 1) // 2
-    top = k.shape[1]
-    tmp = np.empty((k.shape[0], top))
-    for r in range(refined.shape[0]):
-        i0 = refined[r] // n - w
-        j0 = refined[r] % n - w
+    s = k.shape[1]
+    tmp = np.empty((k.shape[0], s))
+    for r in range(pixels.shape[0]):
+        i0 = pixels[r] // n - w
+        j0 = pixels[r] % n - w
         for a in range(k.shape[0]):
-            for c in range(top):
+            for c in range(s):
                 acc = 0.0
-                for b in range(top):
-                    acc += k[a, b] * (blocks[r, b, c] - first[r])
+                for b in range(s):
+                    acc += k[a, b] * (sb[r, b * s + c] - first[r])
                 tmp[a, c] = acc
         for a in range(k.shape[0]):
             if not 0 <= i0 + a < n:
@@ -231,7 +223,7 @@ def _add_refined(image, refined, blocks, first, k):
                 if not 0 <= j0 + b < n:
                     continue
                 acc = 0.0
-                for c in range(top):
+                for c in range(s):
                     acc += tmp[a, c] * k[b, c]
                 image[i0 + a, j0 + b] += acc
 
@@ -273,23 +265,18 @@ def render(config: VariantConfig, lens: dict, subhalos: dict | None, source: dic
     image = grid.blur_low @ sb0.reshape(n, n) @ grid.blur_low.T
     mean = sb0[:, 0].copy()
     scale = numerics.tolerance * mean.max()
-    # Each level refines a subset of the previous one, so the refined pixels are those of the
-    # second level, and `where` points into them.
-    refined = np.flatnonzero(change > scale)
-    blocks = np.empty((len(refined), top, top))
-    where = np.arange(len(refined))
-    pixels = refined
+    pixels = np.flatnonzero(change > scale)
     for s in levels[1:]:
         if not len(pixels):
             break
         sb = brightness(s, pixels)
-        _upsample_into(blocks, where, sb, s)
         new_mean = sb.mean(axis=1)
-        change = np.abs(new_mean - mean[pixels])
+        # a pixel whose mean still moves goes on to the next level, which replaces these rays
+        keep = (np.abs(new_mean - mean[pixels]) > scale) if s < top else np.zeros(len(pixels), bool)
         mean[pixels] = new_mean
-        keep = change > scale
-        pixels, where = pixels[keep], where[keep]
-    _add_refined(image, refined, blocks, sb0[refined, 0], grid.blur_local)
+        done = ~keep
+        _add_refined(image, pixels[done], sb[done], sb0[pixels[done], 0], grid.blur_local[s])
+        pixels = pixels[keep]
     return image * config.pixel_scale**2
 
 

@@ -36,8 +36,9 @@ def check_split_sizes(sizes: dict[str, int], max_examples: int | None, written: 
              for split, n in sizes.items() if written.get(split, 0) != min(n, max_examples or n)]
     if wrong:
         raise RuntimeError("incomplete build, nothing was kept (" + "; ".join(wrong) + "). Examples were lost "
-                           "on the way to the files: with Beam's local runner, build without Beam or with "
-                           "--nondeterministic_order")
+                           "on the way to the files: with Beam's local runner, build without Beam (one "
+                           "process per config), or try --nondeterministic_order --num_shards 16 with "
+                           "google-crc32c installed (that writer needs both)")
 
 
 class Builder(tfds.core.GeneratorBasedBuilder):
