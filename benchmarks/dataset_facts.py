@@ -12,6 +12,7 @@ import platform
 import time
 
 import numpy as np
+import threadpoolctl
 
 import lens_tfds
 from lens_tfds import noise, population
@@ -78,6 +79,8 @@ def main(argv=None):
     parser.add_argument("--n", type=int, default=200, help="examples per population (single, nsub, anywhere)")
     parser.add_argument("--fsub_n", type=int, default=60, help="examples of the fsub population")
     args = parser.parse_args(argv)
+    threadpoolctl.threadpool_limits(limits=1, user_api="blas")  # as the build processes run
+
     print(f"machine: {platform.processor() or platform.machine()}, {platform.python_version()}")
     print(f"M_host = {population.host_mass(CONFIGS['single_p01']):.4g} M_sun\n")
     lens_tfds.generate_example("single_p01", "train", 1)  # compile the numba kernel first

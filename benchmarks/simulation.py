@@ -8,7 +8,8 @@ datasets' renderer (its subhalo field included), and of rendering the same
 truth through the plain lenstronomy path at supersampling 2 (one NFW entry per subhalo, PSF on
 the pixel grid), the two speed-ups, and the error of each against the converged render
 (lenstronomy at supersampling 8, PSF on the fine grid) in units of the image's 1%-noise sigma
-(RMS over the image). Then the
+(RMS over the image). Each cost is the best of 3 timings of that example (the VM's speed drifts
+with its neighbours' load; both paths are timed alike, one right after the other). Then the
 Beam build throughput with 1 and 2 worker processes, the peak memory of a worker, and the
 separable against the dense Cholesky sampler of the correlated noise.
 """
@@ -25,6 +26,7 @@ import tempfile
 import time
 
 import numpy as np
+import threadpoolctl
 
 import lens_tfds
 from lens_tfds import noise, render
@@ -37,24 +39,33 @@ def sigma_1pct(example) -> float:
     return float(example["noise"]["sigma"]) / float(example["noise"]["p"]) * 0.01
 
 
-def compare(config_name: str, n: int) -> dict:
+def _best_of(repeats: int, fn) -> float:
+    """Least wall time (s) of `repeats` calls: the machine is a shared VM whose speed drifts, and
+    the minimum is the estimate least disturbed by other tenants (timeit's rule)."""
+    best = float("inf")
+    for _ in range(repeats):
+        render._FIELD_CACHE.clear()  # each call makes its subhalo field afresh
+        t0 = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def compare(config_name: str, n: int, repeats: int = 3) -> dict:
     ours, render_only, plain, err_ours, err_plain = [], [], [], [], []
     for i in range(n):
-        t0 = time.perf_counter()
         ex = lens_tfds.generate_example(config_name, "train", i)
-        ours.append(time.perf_counter() - t0)
-        render._FIELD_CACHE.clear()  # count the subhalo field in the render-only time
-        t0 = time.perf_counter()
-        lens_tfds.render_noiseless(ex)
-        render_only.append(time.perf_counter() - t0)
-        t0 = time.perf_counter()
+        ours.append(_best_of(repeats, lambda: lens_tfds.generate_example(config_name, "train", i)))
+        render_only.append(_best_of(repeats, lambda: lens_tfds.render_noiseless(ex)))
+        plain.append(_best_of(repeats, lambda: lens_tfds.render_reference(ex, supersampling_factor=2,
+                                                                             supersampling_convolution=False)))
         coarse = lens_tfds.render_reference(ex, supersampling_factor=2, supersampling_convolution=False)
-        plain.append(time.perf_counter() - t0)
         converged = lens_tfds.render_reference(ex)
         s = sigma_1pct(ex)
         err_ours.append(np.sqrt(np.mean((lens_tfds.render_noiseless(ex) - converged) ** 2)) / s)
         err_plain.append(np.sqrt(np.mean((coarse - converged) ** 2)) / s)
-    return dict(ours=np.array(ours), render=np.array(render_only), plain=np.array(plain), err_ours=np.array(err_ours), err_plain=np.array(err_plain))
+    return dict(ours=np.array(ours), render=np.array(render_only), plain=np.array(plain), err_ours=np.array(err_ours),
+                err_plain=np.array(err_plain))
 
 
 def beam_seconds(config_name: str, n: int, workers: int) -> float:
@@ -127,9 +138,13 @@ def correlated_noise_speed() -> tuple[float, float, float]:
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--n", type=int, default=20, help="examples per population for cost and error")
-    parser.add_argument("--scaling", type=int, default=100, help="examples per split for the Beam scaling run")
+    parser.add_argument("--scaling", type=int, default=1500, help="examples per split for the Beam scaling run")
     parser.add_argument("--scaling_config", default="nsub_p01")
     args = parser.parse_args(argv)
+    # BLAS on one thread, as every build process runs it (`lens_tfds.example.keyed_example`): the
+    # renderer's 79 x 79 products gain nothing from a second thread, whose spinning on the other
+    # core slowed an example 1.7x here (measured); the plain path is timed under the same limit.
+    threadpoolctl.threadpool_limits(limits=1, user_api="blas")
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}")
     lens_tfds.generate_example("nsub_p01", "train", 1)  # compile the kernels first
     print(f"{'config':14s} {'ours ms':>8s} {'render ms':>9s} {'plain ss2 ms':>12s} {'speed-up':>8s} "
