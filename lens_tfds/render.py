@@ -11,9 +11,9 @@ The fast path (`render`) makes the same physics as lenstronomy's `ImageModel` at
   only where an error estimate asks for it (`Numerics`);
 - traces the pixel centres through the SIE, the sheet and the heavy subhalos in one compiled
   pass, with the light subhalos' field interpolated from coarse nodes (`lens_tfds.field`);
-  the rays of refined pixels take the smooth part of that deflection from its cubic
-  Taylor model on the neighbouring centres and only the heavy subhalos per ray; the Sersic clumps are
-  evaluated with numpy (`lens_tfds.raytrace`, each formula checked against lenstronomy);
+  the rays of refined pixels take the smooth part of that deflection from its cubic Taylor
+  model on the neighbouring centres and only the heavy subhalos per ray; the Sersic clumps
+  are evaluated with numpy (`lens_tfds.raytrace`, each formula checked against lenstronomy);
 - applies the PSF and the pixel mean as a linear map: the first level through one separable
   matrix product, each refined pixel through a small local block.
 """
