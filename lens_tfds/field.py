@@ -71,16 +71,14 @@ def deflection(x, y, field: SubhaloField):
     yf = np.ascontiguousarray(np.broadcast_to(np.asarray(y, dtype=np.float64), x.shape).ravel())
     ax, ay = np.zeros_like(xf), np.zeros_like(xf)
     raytrace.nfw_sum(xf, yf, field.heavy, ax, ay)
-    inside = field.covers(xf, yf)
-    if inside.all():
-        raytrace.catmull_rom(field.fx, field.fy, field.origin, field.spacing, xf, yf, ax, ay)
-    elif len(field.light):
+    if len(field.light):
+        inside = field.covers(xf, yf)
         lx, ly = np.zeros(inside.sum()), np.zeros(inside.sum())
         raytrace.catmull_rom(field.fx, field.fy, field.origin, field.spacing, xf[inside], yf[inside], lx, ly)
-        ax[inside] += lx
-        ay[inside] += ly
         ox, oy = np.zeros((~inside).sum()), np.zeros((~inside).sum())
         raytrace.nfw_sum(xf[~inside], yf[~inside], field.light, ox, oy)
+        ax[inside] += lx
+        ay[inside] += ly
         ax[~inside] += ox
         ay[~inside] += oy
     return ax.reshape(x.shape), ay.reshape(x.shape)

@@ -181,6 +181,17 @@ def deflect(x, y, sie, halos, ax, ay):
         ax[i], ay[i] = _lens_deflection(x[i], y[i], sie, halos)
 
 
+@numba.njit(cache=True, inline="always")
+def _smooth_deflection(x, y, sie, fx, fy, fo, fd, wu, wv):
+    """SIE + sheet, plus the Catmull-Rom field (fx, fy) on nodes fd apart from (fo, fo) if any."""
+    ax, ay = _sie_deflection(x, y, sie)
+    if fx.shape[0] > 0:
+        lx, ly = _catmull_rom(fx, fy, fo, fd, x, y, wu, wv)
+        ax += lx
+        ay += ly
+    return ax, ay
+
+
 @numba.njit(cache=True)
 def trace_centres(n, x0, d, sie, halos, fx, fy, fo, fd, sx, sy, bx, by):
     """Deflections at the pixel centres. sx, sy ((n + 4) squared, the grid padded by two pixels)
@@ -190,20 +201,14 @@ def trace_centres(n, x0, d, sie, halos, fx, fy, fo, fd, sx, sy, bx, by):
     """
     wu = np.empty(4)
     wv = np.empty(4)
-    use_field = fx.shape[0] > 0
     for i in range(-2, n + 2):
         y = x0 + i * d
         for j in range(-2, n + 2):
             x = x0 + j * d
-            ax, ay = _sie_deflection(x, y, sie)
-            inside = 0 <= i < n and 0 <= j < n
-            if use_field:
-                lx, ly = _catmull_rom(fx, fy, fo, fd, x, y, wu, wv)
-                ax += lx
-                ay += ly
+            ax, ay = _smooth_deflection(x, y, sie, fx, fy, fo, fd, wu, wv)
             sx[i + 2, j + 2] = ax
             sy[i + 2, j + 2] = ay
-            if inside:
+            if 0 <= i < n and 0 <= j < n:
                 hx, hy = _nfw_deflection(x, y, halos)
                 bx[i * n + j] = x - ax - hx
                 by[i * n + j] = y - ay - hy
@@ -257,7 +262,6 @@ def trace_pixels(pixels, s, n, x0, d, sie, halos, fx, fy, fo, fd, sx, sy, exact,
     """
     wu = np.empty(4)
     wv = np.empty(4)
-    use_field = fx.shape[0] > 0
     for k in range(pixels.shape[0]):
         p = pixels[k]
         i = p // n
@@ -275,13 +279,9 @@ def trace_pixels(pixels, s, n, x0, d, sie, halos, fx, fy, fo, fd, sx, sy, exact,
                 x = cx + u
                 ax, ay = _nfw_deflection(x, y, halos)
                 if direct:
-                    lx, ly = _sie_deflection(x, y, sie)
+                    lx, ly = _smooth_deflection(x, y, sie, fx, fy, fo, fd, wu, wv)
                     ax += lx
                     ay += ly
-                    if use_field:
-                        lx, ly = _catmull_rom(fx, fy, fo, fd, x, y, wu, wv)
-                        ax += lx
-                        ay += ly
                 else:
                     ax += _eval_cubic(kx, u, v)
                     ay += _eval_cubic(ky, u, v)
