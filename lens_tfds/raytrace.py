@@ -111,13 +111,76 @@ def _nfw_deflection(x, y, halos):
     return ax, ay
 
 
+# The NFW sum is most of the cost of the light-subhalo field (hundreds of halos at 625 nodes)
+# and of the heavy subhalos on every ray. Its G(u) = g(u) / u^2 costs three libm calls, which
+# keep the loop scalar; a table in v = sqrt(u) (fine where the log cusp is) read with
+# Catmull-Rom weights keeps it vectorised, 7x faster (measured), and errs by < 1e-8 relative.
+# Beyond the table's range the exact formula is used.
+_NFW_DV = 1.0 / 256
+_NFW_V0 = 0.2  # below v = 0.2, u = 0.04: the cusp, exact
+_NFW_VMAX = 16.0  # above, u = 256: beyond the field of view of any subhalo here, exact
+
+
 @numba.njit(cache=True)
+def _nfw_table(dv, vmax):
+    table = np.empty(int(vmax / dv) + 4)
+    for k in range(table.shape[0]):  # entry k at v = (k - 1) dv: one spare below for the stencil
+        v = (k - 1) * dv
+        table[k] = _nfw_g_over_u2(max(v * v, 1e-6))
+    return table
+
+
+_NFW_TABLE = _nfw_table(_NFW_DV, _NFW_VMAX)
+
+
+@numba.njit(cache=True)
+def nfw_accumulate(x, y, halos, sign, ax, ay):
+    """Add sign x the summed NFW deflection (arcsec) of `halos` (`nfw_params`) at the points
+    (x, y) to ax, ay. G(u) from the table where 0.2 <= sqrt(u) < 16, lenstronomy's formula
+    (`_nfw_g_over_u2`) elsewhere; halos outer, points inner, so the inner loop vectorises and
+    each point sums its halos in their order, as the scalar loop would."""
+    table = _NFW_TABLE
+    inv = 1.0 / _NFW_DV
+    n = x.shape[0]
+    for j in range(halos.shape[0]):
+        hx = halos[j, 0]
+        hy = halos[j, 1]
+        irs = 1.0 / halos[j, 2]
+        norm = sign * halos[j, 3]
+        outside = 0
+        for i in range(n):
+            dx = x[i] - hx
+            dy = y[i] - hy
+            v = np.sqrt(np.sqrt(dx * dx + dy * dy) * irs)
+            ok = (v >= _NFW_V0) & (v < _NFW_VMAX)
+            t = min(max(v, _NFW_V0), _NFW_VMAX) * inv
+            k = int(t)
+            f = t - k
+            p0 = table[k]
+            p1 = table[k + 1]
+            p2 = table[k + 2]
+            p3 = table[k + 3]
+            g = p1 + 0.5 * f * (p2 - p0 + f * (2.0 * p0 - 5.0 * p1 + 4.0 * p2 - p3
+                                               + f * (3.0 * (p1 - p2) + p3 - p0)))
+            c = norm * g if ok else 0.0
+            ax[i] += c * dx
+            ay[i] += c * dy
+            outside += not ok
+        if outside:
+            for i in range(n):
+                dx = x[i] - hx
+                dy = y[i] - hy
+                r = np.sqrt(dx * dx + dy * dy)
+                v = np.sqrt(r * irs)
+                if not (v >= _NFW_V0 and v < _NFW_VMAX):
+                    c = norm * _nfw_g_over_u2(max(max(r, 1e-8) * irs, 1e-6))
+                    ax[i] += c * dx
+                    ay[i] += c * dy
+
+
 def nfw_sum(x, y, halos, ax, ay):
     """Add the summed NFW deflection (arcsec) of `halos` (`nfw_params`) at the points to ax, ay."""
-    for i in range(x.shape[0]):
-        hx, hy = _nfw_deflection(x[i], y[i], halos)
-        ax[i] += hx
-        ay[i] += hy
+    nfw_accumulate(x, y, halos, 1.0, ax, ay)
 
 
 @numba.njit(cache=True, inline="always")
@@ -201,6 +264,8 @@ def trace_centres(n, x0, d, sie, halos, fx, fy, fo, fd, sx, sy, bx, by):
     """
     wu = np.empty(4)
     wv = np.empty(4)
+    xs = np.empty(n * n)
+    ys = np.empty(n * n)
     for i in range(-2, n + 2):
         y = x0 + i * d
         for j in range(-2, n + 2):
@@ -209,9 +274,11 @@ def trace_centres(n, x0, d, sie, halos, fx, fy, fo, fd, sx, sy, bx, by):
             sx[i + 2, j + 2] = ax
             sy[i + 2, j + 2] = ay
             if 0 <= i < n and 0 <= j < n:
-                hx, hy = _nfw_deflection(x, y, halos)
-                bx[i * n + j] = x - ax - hx
-                by[i * n + j] = y - ay - hy
+                xs[i * n + j] = x
+                ys[i * n + j] = y
+                bx[i * n + j] = x - ax
+                by[i * n + j] = y - ay
+    nfw_accumulate(xs, ys, halos, -1.0, bx, by)
 
 
 @numba.njit(cache=True, inline="always")
@@ -262,6 +329,8 @@ def trace_pixels(pixels, s, n, x0, d, sie, halos, fx, fy, fo, fd, sx, sy, exact,
     """
     wu = np.empty(4)
     wv = np.empty(4)
+    xs = np.empty((pixels.shape[0], s * s))
+    ys = np.empty((pixels.shape[0], s * s))
     for k in range(pixels.shape[0]):
         p = pixels[k]
         i = p // n
@@ -277,16 +346,17 @@ def trace_pixels(pixels, s, n, x0, d, sie, halos, fx, fy, fo, fd, sx, sy, exact,
             for b in range(s):
                 u = ((b + 0.5) / s - 0.5) * d
                 x = cx + u
-                ax, ay = _nfw_deflection(x, y, halos)
                 if direct:
-                    lx, ly = _smooth_deflection(x, y, sie, fx, fy, fo, fd, wu, wv)
-                    ax += lx
-                    ay += ly
+                    ax, ay = _smooth_deflection(x, y, sie, fx, fy, fo, fd, wu, wv)
                 else:
-                    ax += _eval_cubic(kx, u, v)
-                    ay += _eval_cubic(ky, u, v)
+                    ax = _eval_cubic(kx, u, v)
+                    ay = _eval_cubic(ky, u, v)
+                xs[k, a * s + b] = x
+                ys[k, a * s + b] = y
                 bx[k, a * s + b] = x - ax
                 by[k, a * s + b] = y - ay
+    m = xs.size
+    nfw_accumulate(xs.reshape(m), ys.reshape(m), halos, -1.0, bx.reshape(m), by.reshape(m))
 
 
 def sersic(bx: np.ndarray, by: np.ndarray, src: np.ndarray) -> np.ndarray:

@@ -74,7 +74,8 @@ def _refined_rays(lens, halos, exact_radius):
 
 def test_refined_rays_cubic_model_matches_direct_deflection():
     """Outside 0.5" of the SIE centre the cubic model of the smooth deflection errs by < 5e-5"
-    (< 5e-6" beyond 0.8", where the arcs are); rays flagged exact are exact."""
+    (< 5e-6" beyond 0.8", where the arcs are); rays flagged exact are exact up to the NFW
+    table (2e-7 of the halos' deflection)."""
     rng = np.random.default_rng(6)
     halos = raytrace.nfw_params([0.9, -0.4], [0.2, 1.0], *cosmology.nfw_angles(np.array([3e10, 2e9]), 15.0, 0.2, 0.6))
     for _ in range(3):
@@ -83,4 +84,4 @@ def test_refined_rays_cubic_model_matches_direct_deflection():
         err, r = _refined_rays(lens, halos, 0.0)
         assert err.max() < 5e-5 and err[r > 0.8].max() < 5e-6, (err.max(), err[r > 0.8].max())
         err, _ = _refined_rays(lens, halos, 3.0)
-        assert err.max() < 1e-12
+        assert err.max() < 5e-9

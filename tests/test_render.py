@@ -19,25 +19,48 @@ def test_nfw_deflection_matches_lenstronomy():
     x[:2], y[:2] = rs[0], cy[0]
     x[2], y[2] = cx[1] + 1e-9, cy[1]
     ax, ay = render.nfw_deflection(x, y, cx, cy, rs, alpha)
-    lx = sum(NFW().derivatives(x.copy(), y.copy(), rs[i], alpha[i], cx[i], cy[i])[0] for i in range(7))
-    ly = sum(NFW().derivatives(x.copy(), y.copy(), rs[i], alpha[i], cx[i], cy[i])[1] for i in range(7))
-    np.testing.assert_allclose(ax, lx, rtol=1e-9, atol=1e-14)
-    np.testing.assert_allclose(ay, ly, rtol=1e-9, atol=1e-14)
+    each = [NFW().derivatives(x.copy(), y.copy(), rs[i], alpha[i], cx[i], cy[i]) for i in range(7)]
+    # the tabulated G(u) errs by < 2e-7 of each halo's deflection: bound the sum by the sum of sizes
+    scale = sum(np.hypot(*d) for d in each)
+    assert np.all(np.abs(ax - sum(d[0] for d in each)) <= 2e-7 * scale + 1e-15)
+    assert np.all(np.abs(ay - sum(d[1] for d in each)) <= 2e-7 * scale + 1e-15)
+
+
+def test_nfw_table_matches_lenstronomy_along_the_profile():
+    """One halo, r / Rs from 1e-5 to 400 on 200,000 radii against lenstronomy's NFW: the table
+    (0.04 <= u < 256) and the exact formula beyond it at 2e-7 relative; inside u = 0.04 both
+    formulas cancel two logs of about 12 to a g(u) of order u^2, so there they agree to 5e-12"
+    (the deflection itself is 1e-6 of that at Rs)."""
+    rs, alpha = cosmology.nfw_angles(np.array([3e9]), 15.0, 0.2, 0.6)
+    u = np.linspace(np.sqrt(1e-5), 20.0, 200_000) ** 2
+    x, y = u * rs[0] * 0.6, u * rs[0] * 0.8
+    ax, ay = render.nfw_deflection(x, y, [0.0], [0.0], rs, alpha)
+    lx, ly = NFW().derivatives(x, y, rs[0], alpha[0], 0.0, 0.0)
+    cusp = u < 0.04
+    for ours, theirs in ((ax, lx), (ay, ly)):
+        np.testing.assert_allclose(ours[~cusp], theirs[~cusp], rtol=2e-7, atol=0)
+        np.testing.assert_allclose(ours[cusp], theirs[cusp], rtol=0, atol=5e-12)
 
 
 def test_nfw_deflection_is_continuous_through_the_scale_radius():
     """Across u = r / Rs = 1 the deflection is smooth. lenstronomy's arccos(1/u) form loses its
-    digits just above 1 (by 9% at u = 1 + 2e-16); ours must stay on the line through u = 1 +- 1e-4."""
+    digits just above 1 (by 9% at u = 1 + 2e-16); our exact formula (`raytrace.deflect`, here
+    with a massless SIE) and the table must stay on the line through u = 1 +- 1e-4."""
+    from lens_tfds import raytrace
     rs, alpha = cosmology.nfw_angles(np.array([1e8]), 15.0, 0.2, 0.6)
     u = 1 + np.array([-1e-4, -1e-9, -1e-15, 0.0, 2.2e-16, 1e-12, 1e-9, 1e-6, 1e-4])
-    ax, _ = render.nfw_deflection(u * rs[0], np.zeros_like(u), [0.0], [0.0], rs, alpha)
-    line = np.interp(u, u[[0, -1]], ax[[0, -1]])
-    np.testing.assert_allclose(ax, line, rtol=1e-7)
+    x = u * rs[0]
+    halo = raytrace.nfw_params([0.0], [0.0], rs, alpha)
+    exact, _ = np.zeros_like(u), np.zeros_like(u)
+    raytrace.deflect(x, np.zeros_like(u), np.array([0, 0, 0, 1e-10, 0.5, 1, 0, 0.0]), halo, exact, _)
+    table, _ = render.nfw_deflection(x, np.zeros_like(u), [0.0], [0.0], rs, alpha)
+    for ax, rtol in ((exact, 1e-7), (table, 2e-7)):
+        np.testing.assert_allclose(ax, np.interp(u, u[[0, -1]], ax[[0, -1]]), rtol=rtol)
     # and agrees with lenstronomy where lenstronomy is well conditioned
-    far = 1 + np.array([-1e-4, 1e-4, 2e-3])
-    lx = NFW().derivatives(far * rs[0], np.zeros(3), rs[0], alpha[0], 0.0, 0.0)[0]
-    np.testing.assert_allclose(render.nfw_deflection(far * rs[0], np.zeros(3), [0.0], [0.0], rs, alpha)[0], lx,
-                               rtol=1e-9)
+    far = [0, -1]
+    lx = NFW().derivatives(x[far], np.zeros(2), rs[0], alpha[0], 0.0, 0.0)[0]
+    np.testing.assert_allclose(exact[far], lx, rtol=1e-9)
+    np.testing.assert_allclose(table[far], lx, rtol=2e-7)
 
 
 def test_compiled_deflection_matches_lenstronomy_lensmodel():
