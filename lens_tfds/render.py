@@ -31,7 +31,7 @@ from lenstronomy.LensModel.lens_model import LensModel
 from lenstronomy.LightModel.light_model import LightModel
 from lenstronomy.Util import kernel_util, util
 
-from lens_tfds import field, raytrace
+from lens_tfds import field, noise, raytrace
 from lens_tfds.config import VariantConfig
 
 PSF_TRUNCATION = 5.0  # in PSF sigmas, lenstronomy's default
@@ -42,9 +42,15 @@ class Numerics:
     """Settings of the fast renderer.
 
     levels: supersampling factors, the first 1. Every pixel is sampled at its centre; a pixel
-        moves up one level while its mean changes by more than `tolerance` x the brightest
-        pixel. From the first level to the second an estimate stands in for that change: the
+        moves up from levels[k] to levels[k + 1] while its mean changes by more than
+        tolerance[k] x the reference signal: the mean over the arc pixels (`noise.arc_pixels`)
+        of the first-level image, whose 1% is the 1%-noise sigma, so 1.5e-3 is 0.15 of that
+        sigma. From the first level to the second an estimate stands in for that change: the
         midpoint rule's error (Laplacian / 24). The PSF acts on the grid of the last level.
+    tolerance: one per step up. The last step, to 8 x 8 rays, costs most and is looser.
+    subgrid_tolerance: from 4 x 4 rays on, a pixel also moves up while the midpoint-rule error
+        estimated from its own rays exceeds this: a Sersic cusp inside a pixel can keep the
+        2 x 2 and 4 x 4 means close while both are well off (36 sigma in one pixel, seen).
     exact_radius: the rays of refined pixels take the smooth deflection (SIE, sheet, light
         field) from its cubic Taylor model on the 5 x 5 pixel centres around them, except within
         this many pixels of the SIE centre, where it is not smooth and is evaluated per ray.
@@ -54,7 +60,8 @@ class Numerics:
     """
 
     levels: tuple[int, ...] = (1, 2, 4, 8)
-    tolerance: float = 2e-4
+    tolerance: tuple[float, ...] = (1.5e-3, 1.5e-3, 1.2e-2)
+    subgrid_tolerance: float = 3e-3
     light_mass: float = 1e8
     field_step: int = 4
     exact_radius: float = 8.0
@@ -62,6 +69,9 @@ class Numerics:
     def __post_init__(self):
         if any(b % a for a, b in zip(self.levels, self.levels[1:])) or self.levels[0] != 1:
             raise ValueError(f"supersampling levels must start at 1 and each divide the next, got {self.levels}")
+        if len(self.tolerance) != len(self.levels) - 1:
+            raise ValueError(f"one tolerance per step up: {len(self.levels) - 1} for levels {self.levels}, "
+                             f"got {self.tolerance}")
 
 
 DEFAULT_NUMERICS = Numerics()
@@ -199,6 +209,24 @@ def _midpoint_error(sb: np.ndarray) -> np.ndarray:
 
 
 @numba.njit(cache=True)
+def _subgrid_error(sb, s):
+    """Midpoint-rule error estimate of each pixel's mean from its s x s rays (rows of sb): the
+    mean over its sub-cells of |5-point Laplacian| / 24 (edges repeated), as `_midpoint_error`
+    does for the first level."""
+    out = np.empty(sb.shape[0])
+    for r in range(sb.shape[0]):
+        acc = 0.0
+        for a in range(s):
+            for b in range(s):
+                c = sb[r, a * s + b]
+                lap = (sb[r, max(a - 1, 0) * s + b] + sb[r, min(a + 1, s - 1) * s + b] + sb[r, a * s + max(b - 1, 0)]
+                       + sb[r, a * s + min(b + 1, s - 1)] - 4 * c)
+                acc += abs(lap)
+        out[r] = acc / (24 * s * s)
+    return out
+
+
+@numba.njit(cache=True)
 def _add_refined(image, pixels, sb, first, k):
     """Add to the (n, n) image, for each pixel, k (its s x s rays sb - its first-level value)
     k^T: the change its refinement makes, spread over the 2w+1 squared pixels the PSF reaches.
@@ -264,15 +292,21 @@ def render(config: VariantConfig, lens: dict, subhalos: dict | None, source: dic
     change = _midpoint_error(sb0.reshape(n, n)).ravel()
     image = grid.blur_low @ sb0.reshape(n, n) @ grid.blur_low.T
     mean = sb0[:, 0].copy()
-    scale = numerics.tolerance * mean.max()
-    pixels = np.flatnonzero(change > scale)
-    for s in levels[1:]:
+    arcs = image[noise.arc_pixels(config, lens, image)]
+    reference = arcs.mean() if len(arcs) and arcs.mean() > 0 else mean.max()
+    pixels = np.flatnonzero(change > numerics.tolerance[0] * reference)
+    for step, s in enumerate(levels[1:], start=1):
         if not len(pixels):
             break
         sb = brightness(s, pixels)
         new_mean = sb.mean(axis=1)
         # a pixel whose mean still moves goes on to the next level, which replaces these rays
-        keep = (np.abs(new_mean - mean[pixels]) > scale) if s < top else np.zeros(len(pixels), bool)
+        if s < top:
+            keep = np.abs(new_mean - mean[pixels]) > numerics.tolerance[step] * reference
+            if s >= 4:
+                keep |= _subgrid_error(sb, s) > numerics.subgrid_tolerance * reference
+        else:
+            keep = np.zeros(len(pixels), bool)
         mean[pixels] = new_mean
         done = ~keep
         _add_refined(image, pixels[done], sb[done], sb0[pixels[done], 0], grid.blur_local[s])

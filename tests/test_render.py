@@ -139,12 +139,13 @@ def test_fast_renderer_matches_converged_lenstronomy(name, index):
 
 def test_units_counts_per_pixel():
     """Pixels hold counts/s: with a negligible lens, the image sums to the source's total flux
-    (lenstronomy's closed form for a Sersic profile)."""
+    (lenstronomy's closed form for a Sersic profile). The tolerances are in units of the arcs'
+    signal, which here is the source's bright core, so they are tightened for a 1e-3 total."""
     cfg = CONFIGS["single_p01"]
     lens = dict(theta_E=1e-6, center_x=0.0, center_y=0.0, e1=0.0, e2=0.0)
     src = {k: np.array([v]) for k, v in dict(R_sersic=0.3, n_sersic=1.0, e1=0.0, e2=0.0, center_x=0.0,
                                              center_y=0.0, amp=1.0).items()}
-    img = render.render(cfg, lens, None, src)
+    img = render.render(cfg, lens, None, src, render.Numerics(tolerance=(2e-4, 2e-4, 2e-4)))
     from lenstronomy.LightModel.Profiles.sersic import SersicElliptic
     total = SersicElliptic().total_flux(amp=1.0, R_sersic=0.3, n_sersic=1.0, e1=0.0, e2=0.0)
     np.testing.assert_allclose(img.sum(), total, rtol=1e-3)
