@@ -18,7 +18,7 @@ def pixel_radii(config: VariantConfig, lens: dict) -> np.ndarray:
     """(n, n) distance (arcsec) of each pixel centre from the lens centre."""
     n, d = config.num_pixels, config.pixel_scale
     c = -(n - 1) / 2 * d + d * np.arange(n)
-    return np.hypot(c[None, :] - lens["center_x"], c[:, None] - lens["center_y"])
+    return np.sqrt(((c - lens["center_x"]) ** 2)[None, :] + ((c - lens["center_y"]) ** 2)[:, None])
 
 
 def annulus_mask(config: VariantConfig, lens: dict) -> np.ndarray:
@@ -35,14 +35,14 @@ def bright_pixels(config: VariantConfig, lens: dict, twin: np.ndarray) -> np.nda
 
 def _band_pixels(config: VariantConfig, lens: dict) -> np.ndarray:
     """Pixels whose square meets the ring band (closest point inside the outer circle and
-    farthest point outside the inner one)."""
+    farthest point outside the inner one). Squared distances, from one axis at a time."""
     n, d = config.num_pixels, config.pixel_scale
     c = -(n - 1) / 2 * d + d * np.arange(n)
-    dx = np.abs(c[None, :] - lens["center_x"]) + np.zeros((n, 1))
-    dy = np.abs(c[:, None] - lens["center_y"]) + np.zeros((1, n))
-    near = np.hypot(np.maximum(dx - d / 2, 0), np.maximum(dy - d / 2, 0))
-    far = np.hypot(dx + d / 2, dy + d / 2)
-    return (near <= lens["theta_E"] + config.ring_band) & (far >= lens["theta_E"] - config.ring_band)
+    dx, dy = np.abs(c - lens["center_x"]), np.abs(c - lens["center_y"])
+    near = (np.maximum(dx - d / 2, 0) ** 2)[None, :] + (np.maximum(dy - d / 2, 0) ** 2)[:, None]
+    far = ((dx + d / 2) ** 2)[None, :] + ((dy + d / 2) ** 2)[:, None]
+    inner = max(lens["theta_E"] - config.ring_band, 0.0)
+    return (near <= (lens["theta_E"] + config.ring_band) ** 2) & (far >= inner**2)
 
 
 def place_most_massive(rng: np.random.Generator, config: VariantConfig, lens: dict,
