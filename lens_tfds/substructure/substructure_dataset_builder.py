@@ -44,7 +44,7 @@ def check_split_sizes(sizes: dict[str, int], max_examples: int | None, written: 
 class Builder(tfds.core.GeneratorBasedBuilder):
     """Simulated strong-lens images, macro-only (label 0) and with subhalos (label 1)."""
 
-    VERSION = tfds.core.Version("1.3.0")
+    VERSION = tfds.core.Version("1.4.0")
     RELEASE_NOTES = {
         "1.0.0": "First release: the 12 variants of Diaz Rivero & Dvorkin (2019).",
         "1.1.0": "Faster renderer: supersampling 2 -> 4 -> 8 refined per pixel by an error estimate, "
@@ -61,6 +61,13 @@ class Builder(tfds.core.GeneratorBasedBuilder):
                  "of view, which the sheet and the effective Einstein radius now also use; NFW "
                  "scale radii by lenstronomy's M^(1/3) scaling; the NFW deflection well conditioned "
                  "at r = Rs. Still about 0.03 of the 1%-noise sigma (RMS) from the converged render.",
+        "1.4.0": "The image is stored as raw float32 bytes (it decodes to the same (79, 79, 1) float32 "
+                 "tensor). NFW sums from a table of G(u) (within 2e-7 of lenstronomy). Refinement "
+                 "tolerances in units of the arcs' mean signal (0.15, 0.15 and 1.2 of the 1%-noise "
+                 "sigma per step), and from 4 x 4 rays on also the midpoint-rule estimate of each "
+                 "pixel's own rays: about 27% fewer refined rays at the same error (0.03 of the "
+                 "1%-noise sigma). The effective Einstein radius in three passes (within 1e-8 arcsec "
+                 "of brentq's root).",
     }
     BUILDER_CONFIGS = [
         SubstructureConfig(name=v.name, variant=v, description=(
