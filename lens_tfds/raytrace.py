@@ -3,7 +3,8 @@ Sersic surface brightness at the deflected positions, in one pass over the rays.
 
 Each formula is lenstronomy's, term for term (the tests compare them on random inputs):
 - SIE: `NIE` with lenstronomy's SIE smoothing (`s_scale` = 1e-10) and its `param_conv`;
-- NFW: `NFW.derivatives`, summed over halos;
+- NFW: `NFW.derivatives`, summed over halos (exact in `deflect`; from a table of its g(u) / u^2
+  within 2e-7 in `nfw_accumulate`, which the renderer, the field and the sheet use);
 - SERSIC_ELLIPSE: `SersicElliptic.function` (product-average radius, lenstronomy's inner
   smoothing, zero beyond 1000 R_sersic).
 Parameters travel as small float arrays made by `sie_params`, `nfw_params` and `sersic_params`,
