@@ -256,30 +256,65 @@ def _smooth_deflection(x, y, sie, fx, fy, fo, fd, wu, wv):
     return ax, ay
 
 
-@numba.njit(cache=True)
+def sie_grid(g: np.ndarray, sie: np.ndarray):
+    """SIE + sheet deflection (arcsec) at the points (g[j], g[i]) of a square grid, as (m, m)
+    arrays [i, j]: the formula of `_sie_deflection` through numpy, whose SIMD arctan and arctanh
+    make it twice as fast as the compiled scalar loop (measured; same values to 4e-16)."""
+    dx, dy = (g - sie[0])[None, :], (g - sie[1])[:, None]
+    b, s, q, c, sn = sie[2], sie[3], sie[4], sie[5], sie[6]
+    xr = dx * c + dy * sn
+    yr = dy * c - dx * sn
+    psi = np.sqrt(q * q * (s * s + xr * xr) + yr * yr)
+    e = np.sqrt(1.0 - q * q)
+    fx = np.arctan(e * xr / (psi + s))
+    fx *= b / e
+    fy = np.arctanh(e * yr / (psi + q * q * s))
+    fy *= b / e
+    return fx * c - fy * sn + sie[7] * dx, fx * sn + fy * c + sie[7] * dy
+
+
+@functools.lru_cache(maxsize=16)
+def _catmull_rom_matrix(g: tuple, origin: float, spacing: float, m: int) -> np.ndarray:
+    """(len(g), m) Catmull-Rom weights of the m nodes origin + spacing * k at the points g, as
+    `_catmull_rom` takes them (nodes off the grid dropped): on a grid the 2-d interpolation is
+    W f W^T."""
+    w = np.zeros((len(g), m))
+    weights = np.empty(4)
+    for row, x in enumerate(g):
+        u = (x - origin) / spacing
+        j = int(np.floor(u))
+        _cr_weights(u - j, weights)
+        for b in range(4):
+            if 0 <= j - 1 + b < m:
+                w[row, j - 1 + b] = weights[b]
+    return w
+
+
+@functools.lru_cache(maxsize=8)
+def _centre_points(n: int, x0: float, d: float):
+    c = x0 + d * np.arange(n)
+    return (np.ascontiguousarray(np.broadcast_to(c[None, :], (n, n)).ravel()),
+            np.ascontiguousarray(np.broadcast_to(c[:, None], (n, n)).ravel()))
+
+
 def trace_centres(n, x0, d, sie, halos, fx, fy, fo, fd, sx, sy, bx, by):
     """Deflections at the pixel centres. sx, sy ((n + 4) squared, the grid padded by two pixels)
     get the smooth deflection: SIE + sheet, plus the field (fx, fy) sampled on nodes fd apart
     from (fo, fo) (none if empty); bx, by (n * n) the source-plane positions (arcsec) of the
     n * n centres, which also feel the halos. x0, d: centre of pixel 0 and pixel size.
     """
-    wu = np.empty(4)
-    wv = np.empty(4)
-    xs = np.empty(n * n)
-    ys = np.empty(n * n)
-    for i in range(-2, n + 2):
-        y = x0 + i * d
-        for j in range(-2, n + 2):
-            x = x0 + j * d
-            ax, ay = _smooth_deflection(x, y, sie, fx, fy, fo, fd, wu, wv)
-            sx[i + 2, j + 2] = ax
-            sy[i + 2, j + 2] = ay
-            if 0 <= i < n and 0 <= j < n:
-                xs[i * n + j] = x
-                ys[i * n + j] = y
-                bx[i * n + j] = x - ax
-                by[i * n + j] = y - ay
-    nfw_accumulate(xs, ys, halos, -1.0, bx, by)
+    g = x0 + d * np.arange(-2, n + 2)
+    sx[...], sy[...] = sie_grid(g, sie)
+    if fx.shape[0]:
+        w = _catmull_rom_matrix(tuple(g), float(fo), float(fd), fx.shape[0])
+        sx += w @ fx @ w.T
+        sy += w @ fy @ w.T
+    c = g[2:-2]
+    bx[:] = (c[None, :] - sx[2:-2, 2:-2]).ravel()
+    by[:] = (c[:, None] - sy[2:-2, 2:-2]).ravel()
+    if len(halos):
+        xs, ys = _centre_points(n, float(x0), float(d))
+        nfw_accumulate(xs, ys, halos, -1.0, bx, by)
 
 
 @numba.njit(cache=True, inline="always")

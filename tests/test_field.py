@@ -85,3 +85,30 @@ def test_refined_rays_cubic_model_matches_direct_deflection():
         assert err.max() < 5e-5 and err[r > 0.8].max() < 5e-6, (err.max(), err[r > 0.8].max())
         err, _ = _refined_rays(lens, halos, 3.0)
         assert err.max() < 5e-9
+
+
+def test_centre_pass_matches_pointwise_deflection():
+    """`trace_centres` (numpy SIE on the grid, the field as W f W^T, halos vectorised) against the
+    compiled pointwise SIE, Catmull-Rom and NFW sum at every padded centre, to 1e-14"."""
+    cfg = get_config("fsub_p01")
+    rng = np.random.default_rng(7)
+    mass = np.concatenate([[3e10], 10 ** rng.uniform(6, 8, 300)])
+    x, y = rng.uniform(-2.5, 2.5, (2, len(mass)))
+    sub = render.subhalo_field(cfg, example.subhalo_lens_params(cfg, mass, x, y))
+    lens = dict(theta_E=1.0, center_x=0.13, center_y=-0.2, e1=0.07, e2=0.02, kappa_sheet=-0.004)
+    sie = raytrace.sie_params(lens)
+    sx, sy, bx, by = np.empty((N + 4, N + 4)), np.empty((N + 4, N + 4)), np.empty(N * N), np.empty(N * N)
+    raytrace.trace_centres(N, X0, D, sie, sub.heavy, sub.fx, sub.fy, sub.origin, sub.spacing, sx, sy, bx, by)
+    g = X0 + D * np.arange(-2, N + 2)
+    gx, gy = (np.ascontiguousarray(a.ravel()) for a in np.meshgrid(g, g))
+    ax, ay = np.empty(gx.size), np.empty(gx.size)
+    raytrace.deflect(gx, gy, sie, np.zeros((0, 4)), ax, ay)
+    raytrace.catmull_rom(sub.fx, sub.fy, sub.origin, sub.spacing, gx, gy, ax, ay)
+    np.testing.assert_allclose(sx.ravel(), ax, rtol=0, atol=1e-14)
+    np.testing.assert_allclose(sy.ravel(), ay, rtol=0, atol=1e-14)
+    inner = (slice(2, -2), slice(2, -2))
+    cx, cy = gx.reshape(N + 4, N + 4)[inner].ravel(), gy.reshape(N + 4, N + 4)[inner].ravel()
+    px, py = np.zeros(cx.size), np.zeros(cx.size)
+    raytrace.nfw_sum(np.ascontiguousarray(cx), np.ascontiguousarray(cy), sub.heavy, px, py)
+    np.testing.assert_allclose(bx, cx - ax.reshape(N + 4, N + 4)[inner].ravel() - px, rtol=0, atol=1e-14)
+    np.testing.assert_allclose(by, cy - ay.reshape(N + 4, N + 4)[inner].ravel() - py, rtol=0, atol=1e-14)
