@@ -115,7 +115,8 @@ def _nfw_deflection(x, y, halos):
 # The NFW sum is most of the cost of the light-subhalo field (hundreds of halos at 625 nodes)
 # and of the heavy subhalos on every ray. Its G(u) = g(u) / u^2 costs three libm calls, which
 # keep the loop scalar; a table in v = sqrt(u) (fine where the log cusp is) read with
-# Catmull-Rom weights keeps it vectorised, 7x faster (measured), and errs by < 1e-8 relative.
+# Catmull-Rom weights keeps it vectorised, 7x faster (measured), and errs by < 2e-7 relative
+# (1.4e-7 just above sqrt(u) = 0.2, 2e-8 beyond 0.5).
 # Beyond the table's range the exact formula is used.
 _NFW_DV = 1.0 / 256
 _NFW_V0 = 0.2  # below v = 0.2, u = 0.04: the cusp, exact
