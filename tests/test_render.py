@@ -165,3 +165,10 @@ def test_catmull_rom_field_reproduces_quadratics():
     raytrace.catmull_rom(f(gx, gy), 2 * f(gx, gy), x0, d, x, y, ax, ay)
     np.testing.assert_allclose(ax, f(x, y), rtol=0, atol=1e-12)
     np.testing.assert_allclose(ay, 2 * f(x, y), rtol=0, atol=1e-12)
+
+
+def test_numerics_reject_mismatched_settings():
+    with pytest.raises(ValueError, match="one tolerance per step up: 3"):
+        render.Numerics(tolerance=(1e-3, 1e-3))
+    with pytest.raises(ValueError, match="must start at 1"):
+        render.Numerics(levels=(2, 4, 8))
