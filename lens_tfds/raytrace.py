@@ -275,13 +275,13 @@ def sie_grid(g: np.ndarray, sie: np.ndarray):
 
 
 @functools.lru_cache(maxsize=16)
-def _catmull_rom_matrix(g: tuple, origin: float, spacing: float, m: int) -> np.ndarray:
-    """(len(g), m) Catmull-Rom weights of the m nodes origin + spacing * k at the points g, as
-    `_catmull_rom` takes them (nodes off the grid dropped): on a grid the 2-d interpolation is
-    W f W^T."""
-    w = np.zeros((len(g), m))
+def _catmull_rom_matrix(n: int, x0: float, d: float, origin: float, spacing: float, m: int) -> np.ndarray:
+    """(n + 4, m) Catmull-Rom weights of the m nodes origin + spacing * k at the padded pixel
+    centres x0 + d * (-2 ... n + 1), as `_catmull_rom` takes them (nodes off the grid dropped):
+    on a grid the 2-d interpolation is W f W^T."""
+    w = np.zeros((n + 4, m))
     weights = np.empty(4)
-    for row, x in enumerate(g):
+    for row, x in enumerate(x0 + d * np.arange(-2, n + 2)):
         u = (x - origin) / spacing
         j = int(np.floor(u))
         _cr_weights(u - j, weights)
@@ -307,7 +307,7 @@ def trace_centres(n, x0, d, sie, halos, fx, fy, fo, fd, sx, sy, bx, by):
     g = x0 + d * np.arange(-2, n + 2)
     sx[...], sy[...] = sie_grid(g, sie)
     if fx.shape[0]:
-        w = _catmull_rom_matrix(tuple(g), float(fo), float(fd), fx.shape[0])
+        w = _catmull_rom_matrix(n, float(x0), float(d), float(fo), float(fd), fx.shape[0])
         sx += w @ fx @ w.T
         sy += w @ fy @ w.T
     c = g[2:-2]
@@ -359,7 +359,7 @@ def trace_pixels(pixels, s, n, x0, d, sie, halos, fx, fy, fo, fd, sx, sy, exact,
     """Source-plane positions (arcsec) of the s x s rays of each flat pixel index, written to
     bx, by (len(pixels), s*s), rays row-major inside the pixel (x along the row).
 
-    The halos deflect every ray exactly. The smooth part (SIE, sheet and field) comes from the
+    The halos deflect every ray one by one (`nfw_accumulate`). The smooth part (SIE, sheet and field) comes from the
     cubic Taylor model of the pixel-centre samples sx, sy of `trace_centres` about each pixel
     centre, except in pixels with `exact` set (near the SIE centre, where it is not smooth),
     which evaluate it as `trace_centres` does.

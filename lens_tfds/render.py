@@ -185,6 +185,14 @@ def _grid(n: int, dpix: float, fwhm: float, numerics: Numerics) -> _Grid:
     return _Grid(n, dpix, float(-(n - 1) / 2 * dpix), blur.reshape(n, n, top).sum(axis=2), blur_local)
 
 
+@numba.njit(cache=True, inline="always")
+def _abs_laplacian(a, i, j):
+    """|5-point Laplacian| of the 2-d array a at [i, j], edges repeated (unit spacing)."""
+    n0, n1 = a.shape
+    return abs(a[max(i - 1, 0), j] + a[min(i + 1, n0 - 1), j] + a[i, max(j - 1, 0)]
+               + a[i, min(j + 1, n1 - 1)] - 4 * a[i, j])
+
+
 @numba.njit(cache=True)
 def _midpoint_error(sb: np.ndarray) -> np.ndarray:
     """Error estimate of pixel means taken from one ray per pixel: the midpoint rule misses
@@ -195,8 +203,7 @@ def _midpoint_error(sb: np.ndarray) -> np.ndarray:
     lap = np.empty_like(sb)
     for i in range(n0):
         for j in range(n1):
-            lap[i, j] = abs(sb[max(i - 1, 0), j] + sb[min(i + 1, n0 - 1), j] + sb[i, max(j - 1, 0)]
-                            + sb[i, min(j + 1, n1 - 1)] - 4 * sb[i, j]) / 24
+            lap[i, j] = _abs_laplacian(sb, i, j) / 24
     out = np.empty_like(sb)
     for i in range(n0):
         for j in range(n1):
@@ -215,13 +222,11 @@ def _subgrid_error(sb, s):
     does for the first level."""
     out = np.empty(sb.shape[0])
     for r in range(sb.shape[0]):
+        rays = sb[r].reshape((s, s))
         acc = 0.0
         for a in range(s):
             for b in range(s):
-                c = sb[r, a * s + b]
-                lap = (sb[r, max(a - 1, 0) * s + b] + sb[r, min(a + 1, s - 1) * s + b] + sb[r, a * s + max(b - 1, 0)]
-                       + sb[r, a * s + min(b + 1, s - 1)] - 4 * c)
-                acc += abs(lap)
+                acc += _abs_laplacian(rays, a, b)
         out[r] = acc / (24 * s * s)
     return out
 
