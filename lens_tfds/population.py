@@ -20,6 +20,13 @@ def sample_mass_function(rng: np.random.Generator, n: int, m_low: float, m_high:
     return (m_low**a + u * (m_high**a - m_low**a)) ** (1.0 / a)
 
 
+def mass_function_mean(m_low: float, m_high: float, slope: float) -> float:
+    """Mean mass (M_sun) of dN/dm ~ m^slope on [m_low, m_high], in closed form."""
+    def integral(power):  # of m^(power - 1) over [m_low, m_high]
+        return np.log(m_high / m_low) if power == 0 else (m_high**power - m_low**power) / power
+    return float(integral(slope + 2.0) / integral(slope + 1.0))
+
+
 def draw_m_high(rng: np.random.Generator, config: VariantConfig, half: int) -> float:
     """m_high (M_sun), log-uniform in the lower (half 0) or upper (half 1) m_high range."""
     edges = (config.m_range[0], config.m_split, config.m_range[1])
@@ -36,7 +43,7 @@ def _fill_band(rng, m_top: float, config: VariantConfig, low: float, high: float
     [low, high]; a set that overshoots the band is discarded and drawn anew."""
     if low <= m_top <= high:
         return np.array([m_top])
-    mean = sample_mass_function(np.random.default_rng(0), 4096, config.m_min, m_top, config.mass_slope).mean()
+    mean = mass_function_mean(config.m_min, m_top, config.mass_slope)  # sizes the batches
     for _ in range(MAX_FSUB_TRIES):
         masses, total = [np.array([m_top])], m_top
         while total < low:

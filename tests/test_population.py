@@ -127,3 +127,14 @@ def test_unknown_config_names_the_known_ones():
         get_config("nsub_p02")
     assert len(CONFIGS) == 12 and isinstance(CONFIGS["single_p10_l010"], VariantConfig)
     assert CONFIGS["single_p10_l005"].correlation_length == 0.05
+
+
+def test_mass_function_mean_is_the_sample_mean():
+    rng = np.random.default_rng(7)
+    for lo, hi, slope in ((1e6, 1e9, -1.9), (1e6, 3e10, -1.9), (1e6, 1e8, -2.0), (1e6, 1e8, -1.5)):
+        m = population.sample_mass_function(rng, 400_000, lo, hi, slope)
+        stderr = m.std() / np.sqrt(len(m))
+        assert abs(population.mass_function_mean(lo, hi, slope) - m.mean()) < 5 * stderr, (lo, hi, slope)
+    from scipy import integrate  # and against the integral, where the closed form has its log branch
+    num = integrate.quad(lambda v: v**-1.0, 1e6, 1e8)[0] / integrate.quad(lambda v: v**-2.0, 1e6, 1e8)[0]
+    assert abs(population.mass_function_mean(1e6, 1e8, -2.0) / num - 1) < 1e-6
