@@ -29,6 +29,17 @@ def _edge_rule(half: float):
     return t, w
 
 
+def _subhalo_deflector(subhalos: dict | field.SubhaloField | None):
+    """(x, y) -> subhalo deflection: the field as the renderer deflects, or each halo summed
+    exactly; None if there are no subhalos."""
+    if isinstance(subhalos, field.SubhaloField):
+        return lambda x, y: field.deflection(x, y, subhalos)
+    if subhalos is not None and len(subhalos["x"]):
+        return lambda x, y: render.nfw_deflection(x, y, subhalos["x"], subhalos["y"], subhalos["Rs"],
+                                                  subhalos["alpha_Rs"])
+    return None
+
+
 def mean_subhalo_convergence(subhalos: dict | field.SubhaloField, fov: float) -> float:
     """Mean convergence of the subhalos over the square field of view of side `fov` (arcsec).
 
@@ -36,12 +47,8 @@ def mean_subhalo_convergence(subhalos: dict | field.SubhaloField, fov: float) ->
     `field.SubhaloField` the renderer deflects with. The integral of kappa over the square is
     half the outward flux of the subhalo deflection through its four edges.
     """
-    if isinstance(subhalos, field.SubhaloField):
-        deflect = lambda x, y: field.deflection(x, y, subhalos)  # noqa: E731
-    elif len(subhalos["x"]):
-        deflect = lambda x, y: render.nfw_deflection(  # noqa: E731
-            x, y, subhalos["x"], subhalos["y"], subhalos["Rs"], subhalos["alpha_Rs"])
-    else:
+    deflect = _subhalo_deflector(subhalos)
+    if deflect is None:
         return 0.0
     half = fov / 2
     t, w = _edge_rule(half)
@@ -54,17 +61,25 @@ def mean_subhalo_convergence(subhalos: dict | field.SubhaloField, fov: float) ->
     return float(flux / 2 / fov**2)
 
 
+@functools.lru_cache(maxsize=None)
+def _ring_directions():
+    phi = (np.arange(_RING_POINTS) + 0.5) * 2 * np.pi / _RING_POINTS
+    return np.cos(phi), np.sin(phi)
+
+
+def _ring_mean_radial(radius, lens: dict, deflect) -> np.ndarray:
+    """<alpha . r_hat> / r over rings of the given radii (arcsec) about the lens centre."""
+    radius = np.atleast_1d(np.asarray(radius, dtype=np.float64))
+    cos, sin = _ring_directions()
+    ax, ay = deflect(lens["center_x"] + radius[:, None] * cos, lens["center_y"] + radius[:, None] * sin)
+    return (ax * cos + ay * sin).mean(axis=1) / radius
+
+
 def mean_enclosed_convergence(radius, lens: dict, subhalos: dict | field.SubhaloField | None):
     """Mean convergence of the full lens inside circles of the given radii (arcsec) about the
     lens centre: the azimuthal mean of the radial deflection divided by the radius. subhalos as
     `render.deflection` takes them."""
-    radius = np.atleast_1d(np.asarray(radius, dtype=np.float64))
-    phi = (np.arange(_RING_POINTS) + 0.5) * 2 * np.pi / _RING_POINTS
-    cos, sin = np.cos(phi), np.sin(phi)
-    x = lens["center_x"] + radius[:, None] * cos
-    y = lens["center_y"] + radius[:, None] * sin
-    ax, ay = render.deflection(x, y, lens, subhalos)
-    return (ax * cos + ay * sin).mean(axis=1) / radius
+    return _ring_mean_radial(radius, lens, lambda x, y: render.deflection(x, y, lens, subhalos))
 
 
 def effective_einstein_radius(lens: dict, subhalos: dict | field.SubhaloField | None, bracket=(0.2, 2.5),
@@ -106,18 +121,27 @@ def einstein_radius_near(lens: dict, subhalos: dict | field.SubhaloField | None,
     points nearest the root (within 1e-8" of brentq's root over 60 substructure examples,
     tested; brentq took about six passes).
     """
+    # The SIE's mean convergence inside r is <kappa>(1") / r (homogeneous of degree -1, its
+    # 1e-10" core aside) and the sheet's is kappa_sheet: only the subhalos are summed per pass.
+    sie = float(mean_enclosed_convergence(1.0, {k: v for k, v in lens.items() if k != "kappa_sheet"}, None)[0])
+    sheet, deflect = lens.get("kappa_sheet", 0.0), _subhalo_deflector(subhalos)
+
+    def f(r):
+        r = np.atleast_1d(np.asarray(r, dtype=np.float64))
+        return sie / r + sheet + (_ring_mean_radial(r, lens, deflect) if deflect else 0.0) - 1.0
+
     lo, hi = guess - tolerance, guess + tolerance
-    f_lo, f_hi = mean_enclosed_convergence(np.array([lo, hi]), lens, subhalos) - 1.0
+    f_lo, f_hi = f(np.array([lo, hi]))
     if f_lo < 0 or f_hi > 0:
         return float("nan")
-    r, f = [lo, hi], [float(f_lo), float(f_hi)]
+    r, fr = [lo, hi], [float(f_lo), float(f_hi)]
     estimate = lo + (hi - lo) * f_lo / (f_lo - f_hi) if f_lo != f_hi else guess
     for _ in range(2):
         r.append(float(estimate))
-        f.append(float(mean_enclosed_convergence(estimate, lens, subhalos)[0] - 1.0))
-        if f[-1] == 0.0 or len(set(f)) < len(f):
+        fr.append(float(f(estimate)[0]))
+        if fr[-1] == 0.0 or len(set(fr)) < len(fr):
             return float(estimate)
-        nearest = np.argsort(np.abs(f))[:3]
-        r, f = [r[k] for k in nearest], [f[k] for k in nearest]
-        estimate = min(max(_inverse_quadratic(r, f), lo), hi)
+        nearest = np.argsort(np.abs(fr))[:3]
+        r, fr = [r[k] for k in nearest], [fr[k] for k in nearest]
+        estimate = min(max(_inverse_quadratic(r, fr), lo), hi)
     return float(estimate)
