@@ -30,11 +30,6 @@ class SubhaloField:
     origin: float
     spacing: float
 
-    def covers(self, x, y) -> np.ndarray:
-        """True where the interpolation's stencil lies on the grid."""
-        lo, hi = self.origin + self.spacing, self.origin + (self.fx.shape[0] - 2) * self.spacing
-        return (x >= lo) & (x < hi) & (y >= lo) & (y < hi)
-
 
 def heavy_mask(mass, light_mass: float, count: int) -> np.ndarray:
     """Subhalos deflecting exactly: the most massive (element 0) and all of at least light_mass
@@ -69,16 +64,7 @@ def deflection(x, y, field: SubhaloField):
     x = np.asarray(x, dtype=np.float64)
     xf = np.ascontiguousarray(x.ravel())
     yf = np.ascontiguousarray(np.broadcast_to(np.asarray(y, dtype=np.float64), x.shape).ravel())
-    ax, ay = np.zeros_like(xf), np.zeros_like(xf)
-    raytrace.nfw_sum(xf, yf, field.heavy, ax, ay)
-    if len(field.light):
-        inside = field.covers(xf, yf)
-        lx, ly = np.zeros(inside.sum()), np.zeros(inside.sum())
-        raytrace.catmull_rom(field.fx, field.fy, field.origin, field.spacing, xf[inside], yf[inside], lx, ly)
-        ox, oy = np.zeros((~inside).sum()), np.zeros((~inside).sum())
-        raytrace.nfw_sum(xf[~inside], yf[~inside], field.light, ox, oy)
-        ax[inside] += lx
-        ay[inside] += ly
-        ax[~inside] += ox
-        ay[~inside] += oy
+    ax, ay = np.empty_like(xf), np.empty_like(xf)
+    raytrace.subhalo_deflection(xf, yf, field.heavy, field.light, field.fx, field.fy, field.origin, field.spacing,
+                                ax, ay)
     return ax.reshape(x.shape), ay.reshape(x.shape)

@@ -6,6 +6,8 @@ as the brightest twin pixel outside the annulus theta_E +- mask_half_width.
 """
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from lens_tfds.config import VariantConfig
@@ -14,16 +16,23 @@ BATCH = 256
 MAX_BATCHES = 64
 
 
-def pixel_radii(config: VariantConfig, lens: dict) -> np.ndarray:
-    """(n, n) distance (arcsec) of each pixel centre from the lens centre."""
-    n, d = config.num_pixels, config.pixel_scale
+def _radii(n: int, d: float, center_x: float, center_y: float) -> np.ndarray:
     c = -(n - 1) / 2 * d + d * np.arange(n)
-    return np.sqrt(((c - lens["center_x"]) ** 2)[None, :] + ((c - lens["center_y"]) ** 2)[:, None])
+    return np.sqrt(((c - center_x) ** 2)[None, :] + ((c - center_y) ** 2)[:, None])
+
+
+@functools.lru_cache(maxsize=4)
+def _annulus(n: int, d: float, center_x: float, center_y: float, theta_e: float, half_width: float) -> np.ndarray:
+    mask = np.abs(_radii(n, d, center_x, center_y) - theta_e) <= half_width
+    mask.flags.writeable = False  # shared by every caller of one lens
+    return mask
 
 
 def annulus_mask(config: VariantConfig, lens: dict) -> np.ndarray:
-    """Pixels whose centre lies within theta_E +- mask_half_width of the lens centre."""
-    return np.abs(pixel_radii(config, lens) - lens["theta_E"]) <= config.mask_half_width
+    """Pixels whose centre lies within theta_E +- mask_half_width of the lens centre (read-only).
+    One lens asks for it five times (placement, the renderer's reference signal, the noise): kept."""
+    return _annulus(config.num_pixels, config.pixel_scale, float(lens["center_x"]), float(lens["center_y"]),
+                    float(lens["theta_E"]), config.mask_half_width)
 
 
 def bright_pixels(config: VariantConfig, lens: dict, twin: np.ndarray) -> np.ndarray:

@@ -61,10 +61,13 @@ def sersic_params(source: dict) -> np.ndarray:
     e1, e2 = np.asarray(source["e1"], np.float64), np.asarray(source["e2"], np.float64)
     norm = np.sqrt(np.maximum(np.abs(1 - e1**2 - e2**2), 0.000001))
     n = np.asarray(source["n_sersic"], np.float64)
-    rows = [source["center_x"], source["center_y"], (1 - e1) / norm, -e2 / norm, -e2 / norm, (1 + e1) / norm,
-            np.maximum(sersic._smoothing, np.maximum(0, source["R_sersic"])), sersic.b_n(n), 1.0 / n,
-            source["amp"], sersic._smoothing]
-    return np.ascontiguousarray(np.stack([np.asarray(r, np.float64) * np.ones_like(e1) for r in rows], axis=1))
+    out = np.empty((len(e1), 11))  # filled column by column: np.stack of 11 rows cost 40 us a call
+    out[:, 0], out[:, 1] = source["center_x"], source["center_y"]
+    out[:, 2], out[:, 3], out[:, 5] = (1 - e1) / norm, -e2 / norm, (1 + e1) / norm
+    out[:, 4] = out[:, 3]
+    out[:, 6] = np.maximum(sersic._smoothing, np.maximum(0, source["R_sersic"]))
+    out[:, 7], out[:, 8], out[:, 9], out[:, 10] = sersic.b_n(n), 1.0 / n, source["amp"], sersic._smoothing
+    return out
 
 
 @numba.njit(cache=True, inline="always")
@@ -230,6 +233,38 @@ def catmull_rom(fx, fy, x0, d, x, y, ax, ay):
         sx, sy = _catmull_rom(fx, fy, x0, d, x[k], y[k], wu, wv)
         ax[k] += sx
         ay[k] += sy
+
+
+@numba.njit(cache=True)
+def subhalo_deflection(x, y, heavy, light, fx, fy, fo, fd, ax, ay):
+    """Write to ax, ay the subhalo deflection (arcsec) at the points (x, y): the `heavy` halos
+    summed (`nfw_accumulate`), the `light` ones from their field (fx, fy) on nodes fd apart from
+    (fo, fo) where the Catmull-Rom stencil lies on the grid, summed directly elsewhere."""
+    ax[:] = 0.0
+    ay[:] = 0.0
+    nfw_accumulate(x, y, heavy, 1.0, ax, ay)
+    if light.shape[0] == 0:
+        return
+    lo = fo + fd
+    hi = fo + (fx.shape[0] - 2) * fd
+    wu = np.empty(4)
+    wv = np.empty(4)
+    off = np.zeros(x.shape[0], np.bool_)
+    for k in range(x.shape[0]):
+        if x[k] >= lo and x[k] < hi and y[k] >= lo and y[k] < hi:
+            sx, sy = _catmull_rom(fx, fy, fo, fd, x[k], y[k], wu, wv)
+            ax[k] += sx
+            ay[k] += sy
+        else:
+            off[k] = True
+    idx = np.flatnonzero(off)
+    if idx.shape[0]:
+        ox = np.zeros(idx.shape[0])
+        oy = np.zeros(idx.shape[0])
+        nfw_accumulate(x[idx], y[idx], light, 1.0, ox, oy)
+        for k in range(idx.shape[0]):
+            ax[idx[k]] += ox[k]
+            ay[idx[k]] += oy[k]
 
 
 @numba.njit(cache=True, inline="always")
@@ -403,26 +438,30 @@ def sersic(bx: np.ndarray, by: np.ndarray, src: np.ndarray) -> np.ndarray:
     numpy rather than numba: its SIMD exp and log are about ten times faster than the scalar
     ones a compiled loop calls, and three of them per clump are most of a ray's cost.
     """
-    total = np.zeros_like(bx)
+    if not len(src):
+        return np.zeros_like(bx)
+    total = np.empty_like(bx)
     xs, ys, xe, ye = (np.empty_like(bx) for _ in range(4))
-    for c in src:  # in place, in the order of the formula: no temporaries of the size of bx
+    for k, c in enumerate(src):  # in place: no temporaries of the size of bx
+        a = c[2:6] / c[6]  # the map to elliptical coordinates in units of R_sersic
         np.subtract(bx, c[0], out=xs)
         np.subtract(by, c[1], out=ys)
-        np.multiply(xs, c[2], out=xe)
-        xe += np.multiply(ys, c[3], out=ye)
-        np.multiply(xs, c[4], out=ye)
-        ye += np.multiply(ys, c[5], out=xs)
+        np.multiply(xs, a[0], out=xe)
+        xe += np.multiply(ys, a[1], out=ye)
+        np.multiply(xs, a[2], out=ye)
+        ye += np.multiply(ys, a[3], out=xs)
         r2 = np.multiply(xe, xe, out=xs)
         r2 += np.multiply(ye, ye, out=ys)
-        np.maximum(r2, c[10] ** 2, out=r2)
-        r2 /= c[6] ** 2  # (R / R_sersic)^2
-        value = np.log(r2, out=xe)
+        np.maximum(r2, (c[10] / c[6]) ** 2, out=r2)  # (R / R_sersic)^2, R floored at the smoothing
+        value = np.log(r2, out=xe if k else total)  # the first clump is written to the total
         value *= 0.5 * c[8]
         np.exp(value, out=value)
         value *= c[7]
         np.subtract(c[7], value, out=value)
         np.exp(value, out=value)
         value *= c[9]
-        value[r2 > 1e6] = 0.0  # lenstronomy zeroes beyond 1000 R_sersic
-        total += value
+        if r2.max() > 1e6:  # lenstronomy zeroes beyond 1000 R_sersic (15" or more: rarely here)
+            value[r2 > 1e6] = 0.0
+        if k:
+            total += value
     return total

@@ -204,14 +204,14 @@ def _midpoint_error(sb: np.ndarray) -> np.ndarray:
     for i in range(n0):
         for j in range(n1):
             lap[i, j] = _abs_laplacian(sb, i, j) / 24
+    rows = np.empty_like(sb)  # the 3 x 3 maximum, one axis at a time
+    for i in range(n0):
+        for j in range(n1):
+            rows[i, j] = max(lap[i, max(j - 1, 0)], lap[i, j], lap[i, min(j + 1, n1 - 1)])
     out = np.empty_like(sb)
     for i in range(n0):
         for j in range(n1):
-            m = 0.0
-            for a in range(max(i - 1, 0), min(i + 2, n0)):
-                for b in range(max(j - 1, 0), min(j + 2, n1)):
-                    m = max(m, lap[a, b])
-            out[i, j] = m
+            out[i, j] = max(rows[max(i - 1, 0), j], rows[i, j], rows[min(i + 1, n0 - 1), j])
     return out
 
 
@@ -261,6 +261,16 @@ def _add_refined(image, pixels, sb, first, k):
                 image[i0 + a, j0 + b] += acc
 
 
+@functools.lru_cache(maxsize=4)
+def _exact_pixels(n: int, x0: float, dpix: float, center_x: float, center_y: float, radius: float) -> np.ndarray:
+    """Flat mask of the pixels whose centre lies within radius (arcsec) of the SIE centre; the
+    twin and the substructure image of one lens share it (read-only)."""
+    centre = x0 + dpix * np.arange(n)
+    mask = (np.hypot(centre[None, :] - center_x, centre[:, None] - center_y) <= radius).ravel()
+    mask.flags.writeable = False
+    return mask
+
+
 def render(config: VariantConfig, lens: dict, subhalos: dict | None, source: dict,
            numerics: Numerics = DEFAULT_NUMERICS) -> np.ndarray:
     """Noiseless, PSF-convolved image, (n, n) float64 in counts/s per pixel.
@@ -282,9 +292,8 @@ def render(config: VariantConfig, lens: dict, subhalos: dict | None, source: dic
     smooth_x, smooth_y = np.empty((n + 4, n + 4)), np.empty((n + 4, n + 4))
     bx, by = np.empty(n * n), np.empty(n * n)
     raytrace.trace_centres(n, grid.x0, grid.dpix, sie, halos, fx, fy, fo, fd, smooth_x, smooth_y, bx, by)
-    centre = grid.x0 + grid.dpix * np.arange(n)
-    exact = (np.hypot(centre[None, :] - lens["center_x"], centre[:, None] - lens["center_y"])
-             <= numerics.exact_radius * grid.dpix).ravel()
+    exact = _exact_pixels(n, grid.x0, grid.dpix, float(lens["center_x"]), float(lens["center_y"]),
+                          numerics.exact_radius * grid.dpix)
 
     def brightness(s, pixels):
         bx, by = np.empty((len(pixels), s * s)), np.empty((len(pixels), s * s))
