@@ -431,37 +431,48 @@ def trace_pixels(pixels, s, n, x0, d, sie, halos, fx, fy, fo, fd, sx, sy, exact,
     nfw_accumulate(xs.reshape(m), ys.reshape(m), halos, -1.0, bx.reshape(m), by.reshape(m))
 
 
+@numba.njit(cache=True)
+def _sersic_r2(bx, by, c, r2):
+    """(R / R_sersic)^2 at the points (flat arrays) of the clump row c (`sersic_params`), R
+    floored at lenstronomy's smoothing."""
+    a0, a1, a2, a3 = c[2] / c[6], c[3] / c[6], c[4] / c[6], c[5] / c[6]
+    floor = (c[10] / c[6]) ** 2
+    for i in range(bx.shape[0]):
+        dx = bx[i] - c[0]
+        dy = by[i] - c[1]
+        xe = dx * a0 + dy * a1
+        ye = dx * a2 + dy * a3
+        r2[i] = max(xe * xe + ye * ye, floor)
+
+
+@numba.njit(cache=True)
+def _sersic_add(total, value, r2, amp, first):
+    """total (+)= amp * value, zero beyond 1000 R_sersic (r2 > 1e6) as lenstronomy has it."""
+    for i in range(total.shape[0]):
+        v = amp * value[i] if r2[i] <= 1e6 else 0.0
+        total[i] = v if first else total[i] + v
+
+
 def sersic(bx: np.ndarray, by: np.ndarray, src: np.ndarray) -> np.ndarray:
     """Surface brightness (counts/s/arcsec^2) of the clumps `src` (`sersic_params`) at the
     source-plane points, shaped like bx.
 
-    numpy rather than numba: its SIMD exp and log are about ten times faster than the scalar
-    ones a compiled loop calls, and three of them per clump are most of a ray's cost.
+    The exp and log through numpy, whose SIMD versions are about ten times faster than the
+    scalar ones a compiled loop calls; the arithmetic between them in compiled passes, which
+    fuse numpy's dozen passes over the rays into three.
     """
-    if not len(src):
-        return np.zeros_like(bx)
-    total = np.empty_like(bx)
-    xs, ys, xe, ye = (np.empty_like(bx) for _ in range(4))
-    for k, c in enumerate(src):  # in place: no temporaries of the size of bx
-        a = c[2:6] / c[6]  # the map to elliptical coordinates in units of R_sersic
-        np.subtract(bx, c[0], out=xs)
-        np.subtract(by, c[1], out=ys)
-        np.multiply(xs, a[0], out=xe)
-        xe += np.multiply(ys, a[1], out=ye)
-        np.multiply(xs, a[2], out=ye)
-        ye += np.multiply(ys, a[3], out=xs)
-        r2 = np.multiply(xe, xe, out=xs)
-        r2 += np.multiply(ye, ye, out=ys)
-        np.maximum(r2, (c[10] / c[6]) ** 2, out=r2)  # (R / R_sersic)^2, R floored at the smoothing
-        value = np.log(r2, out=xe if k else total)  # the first clump is written to the total
+    shape = np.shape(bx)
+    bx = np.ascontiguousarray(bx, dtype=np.float64).reshape(-1)
+    by = np.ascontiguousarray(by, dtype=np.float64).reshape(-1)
+    total = np.zeros_like(bx)
+    r2, value = np.empty_like(bx), np.empty_like(bx)
+    for k, c in enumerate(src):
+        _sersic_r2(bx, by, c, r2)
+        np.log(r2, out=value)
         value *= 0.5 * c[8]
+        np.exp(value, out=value)  # (R / R_sersic)^(1/n)
+        value *= -c[7]
+        value += c[7]
         np.exp(value, out=value)
-        value *= c[7]
-        np.subtract(c[7], value, out=value)
-        np.exp(value, out=value)
-        value *= c[9]
-        if r2.max() > 1e6:  # lenstronomy zeroes beyond 1000 R_sersic (15" or more: rarely here)
-            value[r2 > 1e6] = 0.0
-        if k:
-            total += value
-    return total
+        _sersic_add(total, value, r2, c[9], k == 0)
+    return total.reshape(shape)
