@@ -292,12 +292,16 @@ def _smooth_deflection(x, y, sie, fx, fy, fo, fd, wu, wv):
     return ax, ay
 
 
-def sie_grid(g: np.ndarray, sie: np.ndarray):
-    """SIE + sheet deflection (arcsec) at the points (g[j], g[i]) of a square grid, as (m, m)
-    arrays [i, j]: the formula of `_sie_deflection` through numpy, whose SIMD arctan and arctanh
-    make it twice as fast as the compiled scalar loop (measured; same values to 4e-16)."""
+@functools.lru_cache(maxsize=2)
+def _sie_grid(n: int, x0: float, d: float, sie: tuple):
+    """SIE deflection (arcsec), sheet excluded, at the padded pixel centres x0 + d * (-2 ... n + 1)
+    as (n + 4) squared arrays [i, j], with the offsets dx, dy from the SIE centre: the formula of
+    `_sie_deflection` through numpy, whose SIMD arctan and arctanh make it twice as fast as the
+    compiled scalar loop (measured; same values to 4e-16). Kept: a twin and its substructure
+    image differ only in the sheet, which is added to it (read-only arrays)."""
+    g = x0 + d * np.arange(-2, n + 2)
     dx, dy = (g - sie[0])[None, :], (g - sie[1])[:, None]
-    b, s, q, c, sn = sie[2], sie[3], sie[4], sie[5], sie[6]
+    b, s, q, c, sn = sie[2:7]
     xr = dx * c + dy * sn
     yr = dy * c - dx * sn
     psi = np.sqrt(q * q * (s * s + xr * xr) + yr * yr)
@@ -306,7 +310,10 @@ def sie_grid(g: np.ndarray, sie: np.ndarray):
     fx *= b / e
     fy = np.arctanh(e * yr / (psi + q * q * s))
     fy *= b / e
-    return fx * c - fy * sn + sie[7] * dx, fx * sn + fy * c + sie[7] * dy
+    out = fx * c - fy * sn, fx * sn + fy * c, dx, dy
+    for a in out:
+        a.flags.writeable = False
+    return out
 
 
 @functools.lru_cache(maxsize=16)
@@ -339,13 +346,14 @@ def trace_centres(n, x0, d, sie, halos, fx, fy, fo, fd, sx, sy, bx, by):
     from (fo, fo) (none if empty); bx, by (n * n) the source-plane positions (arcsec) of the
     n * n centres, which also feel the halos. x0, d: centre of pixel 0 and pixel size.
     """
-    g = x0 + d * np.arange(-2, n + 2)
-    sx[...], sy[...] = sie_grid(g, sie)
+    ax, ay, dx, dy = _sie_grid(n, float(x0), float(d), tuple(float(v) for v in sie[:7]))
+    np.add(ax, sie[7] * dx, out=sx)  # the sheet
+    np.add(ay, sie[7] * dy, out=sy)
     if fx.shape[0]:
         w = _catmull_rom_matrix(n, float(x0), float(d), float(fo), float(fd), fx.shape[0])
         sx += w @ fx @ w.T
         sy += w @ fy @ w.T
-    c = g[2:-2]
+    c = x0 + d * np.arange(n)
     bx[:] = (c[None, :] - sx[2:-2, 2:-2]).ravel()
     by[:] = (c[:, None] - sy[2:-2, 2:-2]).ravel()
     if len(halos):

@@ -232,22 +232,26 @@ def _subgrid_error(sb, s):
 
 
 @numba.njit(cache=True)
-def _add_refined(image, pixels, sb, first, k):
-    """Add to the (n, n) image, for each pixel, k (its s x s rays sb - its first-level value)
-    k^T: the change its refinement makes, spread over the 2w+1 squared pixels the PSF reaches.
-    k: (2w+1, s), the local PSF-and-bin map of one pixel sampled at s x s."""
+def _add_refined(image, pixels, done, sb, first, k):
+    """Add to the (n, n) image, for each flat pixel index with `done` set, k (its s x s rays sb
+    - its first-level value first[pixel]) k^T: the change its refinement makes, spread over the
+    2w+1 squared pixels the PSF reaches. k: (2w+1, s), the local PSF-and-bin map of one pixel
+    sampled at s x s."""
     n = image.shape[0]
     w = (k.shape[0] - 1) // 2
     s = k.shape[1]
     tmp = np.empty((k.shape[0], s))
     for r in range(pixels.shape[0]):
+        if not done[r]:
+            continue
         i0 = pixels[r] // n - w
         j0 = pixels[r] % n - w
+        f = first[pixels[r]]
         for a in range(k.shape[0]):
             for c in range(s):
                 acc = 0.0
                 for b in range(s):
-                    acc += k[a, b] * (sb[r, b * s + c] - first[r])
+                    acc += k[a, b] * (sb[r, b * s + c] - f)
                 tmp[a, c] = acc
         for a in range(k.shape[0]):
             if not 0 <= i0 + a < n:
@@ -302,10 +306,10 @@ def render(config: VariantConfig, lens: dict, subhalos: dict | None, source: dic
         return raytrace.sersic(bx, by, src)
 
     top = levels[-1]
-    sb0 = raytrace.sersic(bx, by, src)[:, None]
+    sb0 = raytrace.sersic(bx, by, src)
     change = _midpoint_error(sb0.reshape(n, n)).ravel()
     image = grid.blur_low @ sb0.reshape(n, n) @ grid.blur_low.T
-    mean = sb0[:, 0].copy()
+    mean = sb0.copy()
     arcs = image[noise.arc_pixels(config, lens, image)]
     reference = arcs.mean() if len(arcs) and arcs.mean() > 0 else mean.max()
     pixels = np.flatnonzero(change > numerics.tolerance[0] * reference)
@@ -322,8 +326,7 @@ def render(config: VariantConfig, lens: dict, subhalos: dict | None, source: dic
         else:
             keep = np.zeros(len(pixels), bool)
         mean[pixels] = new_mean
-        done = ~keep
-        _add_refined(image, pixels[done], sb[done], sb0[pixels[done], 0], grid.blur_local[s])
+        _add_refined(image, pixels, ~keep, sb, sb0, grid.blur_local[s])
         pixels = pixels[keep]
     return image * config.pixel_scale**2
 
