@@ -44,13 +44,13 @@ class Numerics:
     levels: supersampling factors, the first 1. Every pixel is sampled at its centre; a pixel
         moves up from levels[k] to levels[k + 1] while its mean changes by more than
         tolerance[k] x the reference signal: the mean over the arc pixels (`noise.arc_pixels`)
-        of the first-level image, whose 1% is the 1%-noise sigma, so 1.5e-3 is 0.15 of that
+        of the first-level image, whose 1% is the 1%-noise sigma, so 2e-3 is 0.2 of that
         sigma. From the first level to the second an estimate stands in for that change: the
         midpoint rule's error (Laplacian / 24). The PSF acts on the grid of the last level.
     tolerance: one per step up. The last step, to 8 x 8 rays, costs most and is looser.
-    subgrid_tolerance: from 4 x 4 rays on, a pixel also moves up while the midpoint-rule error
-        estimated from its own rays exceeds this: a Sersic cusp inside a pixel can keep the
-        2 x 2 and 4 x 4 means close while both are well off (36 sigma in one pixel, seen).
+    subgrid_tolerance: a refined pixel below the last level also moves up while the midpoint-rule
+        error estimated from its own rays exceeds this: a Sersic cusp inside a pixel can keep two
+        means close while both are well off (60 sigma in one pixel, seen with 2 x 2 rays).
     exact_radius: the rays of refined pixels take the smooth deflection (SIE, sheet, light
         field) from its cubic Taylor model on the 5 x 5 pixel centres around them, except within
         this many pixels of the SIE centre, where it is not smooth and is evaluated per ray.
@@ -60,10 +60,10 @@ class Numerics:
     """
 
     levels: tuple[int, ...] = (1, 2, 4, 8)
-    tolerance: tuple[float, ...] = (1.5e-3, 1.5e-3, 1.2e-2)
-    subgrid_tolerance: float = 3e-3
+    tolerance: tuple[float, ...] = (2e-3, 2e-3, 4.8e-2)
+    subgrid_tolerance: float = 1.2e-2
     light_mass: float = 1e8
-    field_step: int = 4
+    field_step: int = 5
     exact_radius: float = 8.0
 
     def __post_init__(self):
@@ -321,8 +321,7 @@ def render(config: VariantConfig, lens: dict, subhalos: dict | None, source: dic
         # a pixel whose mean still moves goes on to the next level, which replaces these rays
         if s < top:
             keep = np.abs(new_mean - mean[pixels]) > numerics.tolerance[step] * reference
-            if s >= 4:
-                keep |= _subgrid_error(sb, s) > numerics.subgrid_tolerance * reference
+            keep |= _subgrid_error(sb, s) > numerics.subgrid_tolerance * reference
         else:
             keep = np.zeros(len(pixels), bool)
         mean[pixels] = new_mean

@@ -18,12 +18,12 @@ def _catalog(seed: int, m_high: float) -> dict:
 
 
 def test_field_matches_direct_sum_on_fsub_catalogs():
-    """Hundreds of subhalos: the interpolated light part errs by a median 4e-5" (its cusps,
+    """Hundreds of subhalos: the interpolated light part errs by a median 6e-5" (its cusps,
     smoothed, by up to 1e-3"), against deflections up to 1e-2"; the heavy ones are exact."""
     rng = np.random.default_rng(0)
     for seed, m_high in ((1, 3e8), (2, 5e9), (3, 5e10)):
         subs = _catalog(seed, m_high)
-        f = field.build(subs, CFG.fov / 2, 4 * D, 1e8)
+        f = field.build(subs, CFG.fov / 2, render.DEFAULT_NUMERICS.field_step * D, 1e8)
         assert len(f.light) > 100 and np.all(f.heavy[:, 0] == subs["x"][field.heavy_mask(subs["mass"], 1e8, 0)])
         x, y = rng.uniform(-2.5, 2.5, (2, 3000))
         fx, fy = field.deflection(x, y, f)
@@ -43,7 +43,7 @@ def test_sheet_and_einstein_radius_through_the_field_match_direct_sums():
     lens = dict(theta_E=1.0, center_x=0.1, center_y=-0.05, e1=0.05, e2=0.02)
     for seed, m_high in ((4, 2e8), (5, 3e10)):
         subs = _catalog(seed, m_high)
-        f = field.build(subs, CFG.fov / 2, 4 * D, 1e8)
+        f = field.build(subs, CFG.fov / 2, render.DEFAULT_NUMERICS.field_step * D, 1e8)
         exact = sheet.mean_subhalo_convergence(subs, CFG.fov)
         np.testing.assert_allclose(sheet.mean_subhalo_convergence(f, CFG.fov), exact, rtol=3e-3)
         lens["kappa_sheet"] = -exact

@@ -44,7 +44,7 @@ def check_split_sizes(sizes: dict[str, int], max_examples: int | None, written: 
 class Builder(tfds.core.GeneratorBasedBuilder):
     """Simulated strong-lens images, macro-only (label 0) and with subhalos (label 1)."""
 
-    VERSION = tfds.core.Version("1.4.0")
+    VERSION = tfds.core.Version("1.5.0")
     RELEASE_NOTES = {
         "1.0.0": "First release: the 12 variants of Diaz Rivero & Dvorkin (2019).",
         "1.1.0": "Faster renderer: supersampling 2 -> 4 -> 8 refined per pixel by an error estimate, "
@@ -68,6 +68,12 @@ class Builder(tfds.core.GeneratorBasedBuilder):
                  "pixel's own rays: about 27% fewer refined rays at the same error (0.03 of the "
                  "1%-noise sigma). The effective Einstein radius in three passes (within 1e-8 arcsec "
                  "of brentq's root).",
+        "1.5.0": "Refinement tolerances 0.2, 0.2 and 4.8 of the 1%-noise sigma per step, and the "
+                 "midpoint-rule estimate of each pixel's own rays from 2 x 2 rays on (1.2 sigma): 38% "
+                 "fewer refined rays, 0.05 of the 1%-noise sigma (RMS) from the converged render on "
+                 "average and at most 0.11 over 160 examples (1.4.0: 0.03 and 0.3). The light-subhalo "
+                 "field on nodes every 5 pixels; fsub batches sized by the mass function's closed-form "
+                 "mean. Macro models, sources and subhalo catalogs differ from 1.4.0's.",
     }
     BUILDER_CONFIGS = [
         SubstructureConfig(name=v.name, variant=v, description=(
