@@ -1,6 +1,6 @@
 """Simulation benchmark: the project's path against the plain lenstronomy path, in one run.
 
-    python benchmarks/simulation.py [--n 20] [--scaling 200]
+    python benchmarks/simulation.py [--n 20] [--scaling 3000] [--full]
 
 Per population it prints the cost of one example as the builder makes it
 (`lens_tfds.generate_example`, one process), of rendering only its noiseless image with the
@@ -10,8 +10,10 @@ the pixel grid), the two speed-ups, and the error of each against the converged 
 (lenstronomy at supersampling 8, PSF on the fine grid) in units of the image's 1%-noise sigma
 (RMS over the image). Each cost is the best of 3 timings of that example (the VM's speed drifts
 with its neighbours' load; both paths are timed alike, one right after the other). Then the
-Beam build throughput with 1 and 2 worker processes, the peak memory of a worker, and the
-separable against the dense Cholesky sampler of the correlated noise.
+Beam build throughput with 1 and 2 worker processes (marginal: builds of --scaling and of a
+tenth of it per split, each the best of two), with --full the wall time of whole full-size
+builds, the peak memory of a worker, and the separable against the dense Cholesky sampler of
+the correlated noise.
 """
 from __future__ import annotations
 
@@ -68,14 +70,14 @@ def compare(config_name: str, n: int, repeats: int = 3) -> dict:
                 err_plain=np.array(err_plain))
 
 
-def beam_seconds(config_name: str, n: int, workers: int) -> float:
-    """Wall time (s) of `tfds build` through Beam with `workers` processes, n examples per split."""
+def beam_seconds(config_name: str, n: int | None, workers: int) -> float:
+    """Wall time (s) of `tfds build` through Beam with `workers` processes, n examples per split
+    (None: the full config). A build that fails (an incomplete split among them) raises."""
     d = tempfile.mkdtemp()
     try:
         cmd = ["tfds", "build", "lens_tfds/substructure", "--config", config_name, "--data_dir", d,
-               f"--max_examples_per_split={n}",
                "--beam_pipeline_options=runner=FnApiRunner,direct_running_mode=multi_processing,"
-               f"direct_num_workers={workers}"]
+               f"direct_num_workers={workers}"] + ([f"--max_examples_per_split={n}"] if n else [])
         t0 = time.perf_counter()
         subprocess.run(cmd, check=True, capture_output=True, cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
         return time.perf_counter() - t0
@@ -83,12 +85,15 @@ def beam_seconds(config_name: str, n: int, workers: int) -> float:
         shutil.rmtree(d, ignore_errors=True)
 
 
-def beam_throughput(config_name: str, n: int, workers: int) -> float:
+def beam_throughput(config_name: str, n: int, workers: int, repeats: int = 2) -> float:
     """Marginal images per second of a Beam build: the extra images of a build of n examples per
-    split over one of n / 4, divided by the extra time, so that start-up does not count."""
-    small, large = max(n // 4, 1), n
-    extra = beam_seconds(config_name, large, workers) - beam_seconds(config_name, small, workers)
-    return 3 * (large - small) / extra
+    split over one of n / 10, divided by the extra time, so that start-up (imports, the workers'
+    TensorFlow import at their first shard) does not count. Each build is timed `repeats` times
+    and the least time kept, as for the costs above."""
+    small = max(n // 10, 1)
+    extra = (min(beam_seconds(config_name, n, workers) for _ in range(repeats))
+             - min(beam_seconds(config_name, small, workers) for _ in range(repeats)))
+    return 3 * (n - small) / extra
 
 
 _SPIN = "import time\nt = time.perf_counter()\ns = 0\nfor i in range(10_000_000): s += i * i\nprint(time.perf_counter() - t)"
@@ -138,8 +143,11 @@ def correlated_noise_speed() -> tuple[float, float, float]:
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--n", type=int, default=20, help="examples per population for cost and error")
-    parser.add_argument("--scaling", type=int, default=1500, help="examples per split for the Beam scaling run")
+    parser.add_argument("--scaling", type=int, default=3000, help="examples per split for the Beam scaling run")
     parser.add_argument("--scaling_config", default="nsub_p01")
+    parser.add_argument("--full", action="store_true",
+                        help="also time whole full-size builds (100,000 images) of the scaling config with 1 and "
+                             "2 workers (about 20 min)")
     args = parser.parse_args(argv)
     # BLAS on one thread, as every build process runs it (`lens_tfds.example.keyed_example`): the
     # renderer's 79 x 79 products gain nothing from a second thread, whose spinning on the other
@@ -161,6 +169,17 @@ def main(argv=None):
     print(f"Beam build of {args.scaling_config} (marginal, start-up excluded): 1 worker {one:.1f} img/s, "
           f"2 workers {two:.1f} img/s ({two / one:.2f}x; two plain CPU-bound processes here: "
           f"{cpu_scaling():.2f}x); 100,000 images at 2 workers: {100_000 / two / 60:.0f} min")
+    if args.full:
+        for workers in (1, 2):
+            t0 = time.perf_counter()
+            try:
+                beam_seconds(args.scaling_config, None, workers)
+                outcome = "whole"
+            except subprocess.CalledProcessError as err:  # the builder refuses a split with lost examples
+                lines = [line for line in err.stderr.decode(errors="replace").splitlines() if "incomplete build" in line]
+                outcome = "failed: " + (lines[-1].split("RuntimeError: ")[-1][:120] if lines else f"exit {err.returncode}")
+            print(f"full-size Beam build of {args.scaling_config} (100,000 images), {workers} worker(s): "
+                  f"{(time.perf_counter() - t0) / 60:.1f} min, {outcome}", flush=True)
     print(f"peak memory of one worker making 40 fsub_p01 examples: {worker_peak_memory('fsub_p01', 40):.0f} MiB")
     setup, dense, separable = correlated_noise_speed()
     print(f"correlated noise: dense 6241 x 6241 Cholesky {setup:.1f} s set-up and {dense:.1f} ms a sample; "
