@@ -454,11 +454,11 @@ def _sersic_r2(bx, by, c, r2):
 
 
 @numba.njit(cache=True)
-def _sersic_add(total, value, r2, amp, first):
-    """total (+)= amp * value, zero beyond 1000 R_sersic (r2 > 1e6) as lenstronomy has it."""
+def _sersic_add(total, value, r2, amp):
+    """total += amp * value, zero beyond 1000 R_sersic (r2 > 1e6) as lenstronomy has it."""
     for i in range(total.shape[0]):
-        v = amp * value[i] if r2[i] <= 1e6 else 0.0
-        total[i] = v if first else total[i] + v
+        if r2[i] <= 1e6:
+            total[i] += amp * value[i]
 
 
 def sersic(bx: np.ndarray, by: np.ndarray, src: np.ndarray) -> np.ndarray:
@@ -466,15 +466,15 @@ def sersic(bx: np.ndarray, by: np.ndarray, src: np.ndarray) -> np.ndarray:
     source-plane points, shaped like bx.
 
     The exp and log through numpy, whose SIMD versions are about ten times faster than the
-    scalar ones a compiled loop calls; the arithmetic between them in compiled passes, which
-    fuse numpy's dozen passes over the rays into three.
+    scalar ones a compiled loop calls; the arithmetic before and after them in two compiled
+    passes, which replace a dozen numpy ones (2x faster in all, measured).
     """
     shape = np.shape(bx)
     bx = np.ascontiguousarray(bx, dtype=np.float64).reshape(-1)
     by = np.ascontiguousarray(by, dtype=np.float64).reshape(-1)
     total = np.zeros_like(bx)
     r2, value = np.empty_like(bx), np.empty_like(bx)
-    for k, c in enumerate(src):
+    for c in src:
         _sersic_r2(bx, by, c, r2)
         np.log(r2, out=value)
         value *= 0.5 * c[8]
@@ -482,5 +482,5 @@ def sersic(bx: np.ndarray, by: np.ndarray, src: np.ndarray) -> np.ndarray:
         value *= -c[7]
         value += c[7]
         np.exp(value, out=value)
-        _sersic_add(total, value, r2, c[9], k == 0)
+        _sersic_add(total, value, r2, c[9])
     return total.reshape(shape)
