@@ -402,10 +402,11 @@ def trace_pixels(pixels, s, n, x0, d, sie, halos, fx, fy, fo, fd, sx, sy, exact,
     """Source-plane positions (arcsec) of the s x s rays of each flat pixel index, written to
     bx, by (len(pixels), s*s), rays row-major inside the pixel (x along the row).
 
-    The halos deflect every ray one by one (`nfw_accumulate`). The smooth part (SIE, sheet and field) comes from the
-    cubic Taylor model of the pixel-centre samples sx, sy of `trace_centres` about each pixel
-    centre, except in pixels with `exact` set (near the SIE centre, where it is not smooth),
-    which evaluate it as `trace_centres` does.
+    The halos deflect every ray exactly, in one vectorised pass after the smooth part
+    (`nfw_accumulate`). The smooth part (SIE, sheet and field) comes from the cubic Taylor model
+    of the pixel-centre samples sx, sy of `trace_centres` about each pixel centre, except in
+    pixels with `exact` set (near the SIE centre, where it is not smooth), which evaluate it as
+    `trace_centres` does.
     """
     wu = np.empty(4)
     wv = np.empty(4)
