@@ -12,6 +12,7 @@ import tensorflow_datasets as tfds
 
 from lens_tfds import config as config_lib
 from lens_tfds import example as example_lib
+from lens_tfds import local_runner
 
 _FLOATS = lambda names: tfds.features.FeaturesDict({n: np.float32 for n in names})  # noqa: E731
 _CATALOG = lambda names: tfds.features.FeaturesDict(  # noqa: E731
@@ -28,17 +29,15 @@ class SubstructureConfig(tfds.core.BuilderConfig):
 def check_split_sizes(sizes: dict[str, int], max_examples: int | None, written: dict[str, int]) -> None:
     """Raise RuntimeError naming every split whose written count is not the one asked for.
 
-    Why: Beam's FnApiRunner in multi_processing mode dropped whole shards of a 2 GB split
-    without an error (nsub_p01, 62,132 of 80,000 training examples written), and TFDS does
-    not compare the count with what the builder generates.
+    Why: TFDS does not compare the count with what the builder generates, and a runner can
+    lose examples without an error (Beam's local runner did, see `lens_tfds.local_runner`).
     """
     wrong = [f"{split}: {written.get(split, 0)} written, {min(n, max_examples or n)} asked for"
              for split, n in sizes.items() if written.get(split, 0) != min(n, max_examples or n)]
     if wrong:
         raise RuntimeError("incomplete build, nothing was kept (" + "; ".join(wrong) + "). Examples were lost "
-                           "on the way to the files: with Beam's local runner, build without Beam (one "
-                           "process per config), or try --nondeterministic_order --num_shards 16 with "
-                           "google-crc32c installed (that writer needs both)")
+                           "on the way to the files: check the runner's logs, or build without Beam "
+                           "(one process per config)")
 
 
 class Builder(tfds.core.GeneratorBasedBuilder):
@@ -112,7 +111,8 @@ class Builder(tfds.core.GeneratorBasedBuilder):
         # `_generate_examples` returns: remember both so the two paths give the same examples.
         self._use_beam = bool(download_config.beam_options or download_config.beam_runner)
         self._max_examples = download_config.max_examples_per_split
-        result = super()._download_and_prepare(dl_manager, download_config)
+        with local_runner.size_flushed_data_plane():
+            result = super()._download_and_prepare(dl_manager, download_config)
         # Before TFDS marks the build complete: a short split fails the build instead.
         check_split_sizes(self.builder_config.variant.split_sizes, self._max_examples,
                           {name: info.num_examples for name, info in self.info.splits.items()})
