@@ -5,7 +5,7 @@ count and a largest key as side inputs, a stage that reads the materialised elem
 those side inputs (TFDS's AssignShard), and a count of what reached it. Prints, per run, the
 elements made and the elements the side-input stage saw.
 
-    python benchmarks/beam_transfer.py --n 40000 --size 30000 --workers 2 --runs 2
+    python benchmarks/beam_transfer.py [--n 80000] [--size 30000] [--workers 2] [--runs 3]
 """
 from __future__ import annotations
 
@@ -23,7 +23,7 @@ from lens_tfds import local_runner
 
 
 def make(i: int, size: int) -> tuple[int, bytes]:
-    key = int.from_bytes(hashlib.blake2b(str(i).encode(), digest_size=16).digest(), "big")
+    key = int.from_bytes(hashlib.blake2b(str(i).encode(), digest_size=8).digest(), "big") >> 1  # int64
     return key, os.urandom(size)
 
 
@@ -58,10 +58,10 @@ def run(n: int, size: int, workers: int) -> tuple[int, int, float]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--n", type=int, default=40000, help="elements (default 40000)")
+    parser.add_argument("--n", type=int, default=80000, help="elements (default 80000, a full training split)")
     parser.add_argument("--size", type=int, default=30000, help="bytes per element (default 30000)")
     parser.add_argument("--workers", type=int, default=2, help="direct_num_workers (default 2)")
-    parser.add_argument("--runs", type=int, default=2, help="runs per setting (default 2)")
+    parser.add_argument("--runs", type=int, default=3, help="runs per setting (default 3)")
     args = parser.parse_args()
     print(f"apache-beam {beam.__version__}; {args.n} elements of {args.size} bytes, {args.workers} workers")
     for name, context in (("Beam as installed", contextlib.nullcontext),

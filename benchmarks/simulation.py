@@ -70,20 +70,14 @@ def compare(config_name: str, n: int, repeats: int = 3) -> dict:
                 err_plain=np.array(err_plain))
 
 
-# TFDS's default Beam writer lost training examples of full-size builds in Beam's local runner
-# (README, "Datasets"); this one did not.
-FULL_SIZE_WRITER = ("--nondeterministic_order", "--num_shards", "16")
-
-
-def beam_seconds(config_name: str, n: int | None, workers: int, writer: tuple[str, ...] = ()) -> float:
+def beam_seconds(config_name: str, n: int | None, workers: int) -> float:
     """Wall time (s) of `tfds build` through Beam with `workers` processes, n examples per split
-    (None: the full config), TFDS writer options `writer`. A build that fails (an incomplete
-    split among them) raises."""
+    (None: the full config). A build that fails (an incomplete split among them) raises."""
     d = tempfile.mkdtemp()
     try:
         cmd = ["tfds", "build", "lens_tfds/substructure", "--config", config_name, "--data_dir", d,
                "--beam_pipeline_options=runner=FnApiRunner,direct_running_mode=multi_processing,"
-               f"direct_num_workers={workers}", *writer] + ([f"--max_examples_per_split={n}"] if n else [])
+               f"direct_num_workers={workers}"] + ([f"--max_examples_per_split={n}"] if n else [])
         t0 = time.perf_counter()
         subprocess.run(cmd, check=True, capture_output=True, cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
         return time.perf_counter() - t0
@@ -153,7 +147,7 @@ def main(argv=None):
     parser.add_argument("--scaling_config", default="nsub_p01")
     parser.add_argument("--full", action="store_true",
                         help="also time whole full-size builds (100,000 images) of the scaling config with 1 and "
-                             "2 workers, through TFDS's nondeterministic-order writer (about 20 min)")
+                             "2 workers (about 17 min)")
     args = parser.parse_args(argv)
     # BLAS on one thread, as every build process runs it (`lens_tfds.example.keyed_example`): the
     # renderer's 79 x 79 products gain nothing from a second thread, whose spinning on the other
@@ -179,13 +173,13 @@ def main(argv=None):
         for workers in (1, 2):
             t0 = time.perf_counter()
             try:
-                beam_seconds(args.scaling_config, None, workers, FULL_SIZE_WRITER)
+                beam_seconds(args.scaling_config, None, workers)
                 outcome = "whole"
-            except subprocess.CalledProcessError as err:  # the builder refuses a split with lost examples
-                lines = [line for line in err.stderr.decode(errors="replace").splitlines() if "incomplete build" in line]
-                outcome = "failed: " + (lines[-1].split("RuntimeError: ")[-1][:120] if lines else f"exit {err.returncode}")
-            print(f"full-size Beam build of {args.scaling_config} (100,000 images, {' '.join(FULL_SIZE_WRITER)}), "
-                  f"{workers} worker(s): "
+            except subprocess.CalledProcessError as err:  # a short split, or one worker's 2 GB message
+                lines = [line for line in err.stderr.decode(errors="replace").splitlines()
+                         if "incomplete build" in line or "exceeds GRPC limit" in line]
+                outcome = "failed: " + (lines[-1].split("Error: ")[-1][:120] if lines else f"exit {err.returncode}")
+            print(f"full-size Beam build of {args.scaling_config} (100,000 images), {workers} worker(s): "
                   f"{(time.perf_counter() - t0) / 60:.1f} min, {outcome}", flush=True)
     print(f"peak memory of one worker making 40 fsub_p01 examples: {worker_peak_memory('fsub_p01', 40):.0f} MiB")
     setup, dense, separable = correlated_noise_speed()

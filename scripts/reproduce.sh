@@ -7,12 +7,11 @@
 # Extra lens-fit arguments go in FIT_ARGS, e.g. FIT_ARGS="--cpu_replicas 2" on a CPU machine
 # (2 replicas x 64 = 128 images a step, closer to the paper's 64 per GPU on several GPUs).
 #
-# Builds run without Beam, one process per config and two configs at a time: on one machine
-# Beam's FnApiRunner (multi_processing) silently dropped whole shards of a 2 GB training split
-# (62,132 of 80,000 examples written; the builder now refuses such a build).
+# Builds run through Beam's local runner, one config at a time, with BUILD_WORKERS worker
+# processes (default 2; a full config needs at least 2, README "Datasets").
 #
 # Expected time, from measured rates (README "Benchmarks", docs/RESULTS.md): on 2 CPU cores
-# about 25 min to build each config on one core, so about 50 min for the four; training at about
+# about 7 min to build each config, so about 30 min for the four; training at about
 # 2,500 images/s on 2 CPU replicas, 130 epochs x 80,000 images is about 70 min per config, about
 # 5 h in all. With one GPU the training takes minutes per config and the builds dominate.
 # Killed? Run it again: finished builds are kept by TFDS (an unfinished one restarts) and
@@ -24,15 +23,12 @@ mkdir -p "$work/logs"
 
 build() {
   echo "== $1: build ($(date))"
-  tfds build lens_tfds/substructure --config "$1" --data_dir "$work/data" > "$work/logs/build_$1.log" 2>&1
+  tfds build lens_tfds/substructure --config "$1" --data_dir "$work/data" \
+    --beam_pipeline_options="runner=FnApiRunner,direct_running_mode=multi_processing,direct_num_workers=${BUILD_WORKERS:-2}" \
+    > "$work/logs/build_$1.log" 2>&1
 }
 
-build nsub_p01 & a=$!
-build nsub_p33 & b=$!
-wait "$a"; wait "$b"
-build single_p10_l010 & a=$!
-build anywhere_p01 & b=$!
-wait "$a"; wait "$b"
+for c in nsub_p01 nsub_p33 single_p10_l010 anywhere_p01; do build "$c"; done
 
 for c in nsub_p01 nsub_p33 single_p10_l010 anywhere_p01; do
   echo "== $c: fit ($(date))"
