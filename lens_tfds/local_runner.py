@@ -6,8 +6,8 @@ Why: the FnApiRunner sends each stage's input to its workers through a data-plan
 to the send queue, and only then clears it, while the runner's thread goes on writing chunks:
 a chunk written while the hand-over waits is cleared unsent, without an error. In TFDS's
 default writer the stage that assigns shards reads a materialised split in 10 MB chunks, so
-whole chunks of examples vanish (measured on apache-beam 2.78 with 2 workers: 8,000 - 13,000
-of 80,000 30-kB elements, and 349 - 3,248 of 40,000; a full nsub_p01 build wrote 55,935 of its
+whole chunks of examples vanish (measured on apache-beam 2.78 with 2 workers: 7,000 - 13,000
+of 80,000 30-kB elements, and 0 - 3,248 of 40,000; a full nsub_p01 build wrote 55,935 of its
 80,000 training examples). With size-based flushing only (Beam's own default on the SDK side)
 the stream is written whole and flushed once, as it already is whenever the writes end within
 the first second.

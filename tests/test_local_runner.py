@@ -36,7 +36,9 @@ def test_every_byte_written_reaches_the_send_queue():
     assert worker_handlers.DATA_BUFFER_TIME_LIMIT_MS == before
 
 
-def test_the_builder_runs_its_pipelines_inside_the_context(tmp_path, monkeypatch):
+@pytest.mark.parametrize("use_beam", [True, False])
+def test_the_builder_runs_its_beam_pipelines_inside_the_context(tmp_path, monkeypatch, use_beam):
+    from apache_beam.options.pipeline_options import PipelineOptions
     seen = []
 
     class Ran(Exception):
@@ -48,7 +50,9 @@ def test_the_builder_runs_its_pipelines_inside_the_context(tmp_path, monkeypatch
 
     monkeypatch.setattr(tfds.core.GeneratorBasedBuilder, "_download_and_prepare", record)
     before = worker_handlers.DATA_BUFFER_TIME_LIMIT_MS
+    config = tfds.download.DownloadConfig(
+        beam_options=PipelineOptions(runner="FnApiRunner") if use_beam else None)
     with pytest.raises(Ran):
-        sdb.Builder(config="single_p01", data_dir=str(tmp_path)).download_and_prepare()
-    assert seen == [0]
+        sdb.Builder(config="single_p01", data_dir=str(tmp_path)).download_and_prepare(download_config=config)
+    assert seen == [0 if use_beam else before]
     assert worker_handlers.DATA_BUFFER_TIME_LIMIT_MS == before

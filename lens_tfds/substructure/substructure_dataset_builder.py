@@ -5,6 +5,7 @@ more. All physics lives in `lens_tfds`; see the dataset card (README.md beside t
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 
 import numpy as np
@@ -35,9 +36,9 @@ def check_split_sizes(sizes: dict[str, int], max_examples: int | None, written: 
     wrong = [f"{split}: {written.get(split, 0)} written, {min(n, max_examples or n)} asked for"
              for split, n in sizes.items() if written.get(split, 0) != min(n, max_examples or n)]
     if wrong:
-        raise RuntimeError("incomplete build, nothing was kept (" + "; ".join(wrong) + "). Examples were lost "
-                           "on the way to the files: check the runner's logs, or build without Beam "
-                           "(one process per config)")
+        raise RuntimeError("incomplete build, nothing was kept (" + "; ".join(wrong) + "). The runner lost "
+                           "examples on the way to the files: build again, or build without Beam (one "
+                           "process per config)")
 
 
 class Builder(tfds.core.GeneratorBasedBuilder):
@@ -111,7 +112,7 @@ class Builder(tfds.core.GeneratorBasedBuilder):
         # `_generate_examples` returns: remember both so the two paths give the same examples.
         self._use_beam = bool(download_config.beam_options or download_config.beam_runner)
         self._max_examples = download_config.max_examples_per_split
-        with local_runner.size_flushed_data_plane():
+        with local_runner.size_flushed_data_plane() if self._use_beam else contextlib.nullcontext():
             result = super()._download_and_prepare(dl_manager, download_config)
         # Before TFDS marks the build complete: a short split fails the build instead.
         check_split_sizes(self.builder_config.variant.split_sizes, self._max_examples,
