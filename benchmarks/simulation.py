@@ -11,7 +11,7 @@ the pixel grid), the two speed-ups, and the error of each against the converged 
 (RMS over the image). Each cost is the best of 3 timings of that example (the VM's speed drifts
 with its neighbours' load; both paths are timed alike, one right after the other). Then the
 Beam build throughput with 1 and 2 worker processes (marginal: builds of --scaling and of a
-tenth of it per split, each the best of two), with --full the wall time of whole full-size
+tenth of it per split, each the best of two) beside what two processes gain without Beam, with --full the wall time of whole full-size
 builds, the peak memory of a worker, and the separable against the dense Cholesky sampler of
 the correlated noise.
 """
@@ -107,6 +107,25 @@ def cpu_scaling() -> float:
     return 2 * one / two
 
 
+_MAKE = ("import sys, time, threadpoolctl, lens_tfds\nthreadpoolctl.threadpool_limits(1, 'blas')\n"
+         "config, n = sys.argv[1], int(sys.argv[2])\n"
+         "lens_tfds.generate_example(config, 'train', 0)\nt = time.perf_counter()\n"
+         "[lens_tfds.generate_example(config, 'train', i) for i in range(1, n + 1)]\n"
+         "print(time.perf_counter() - t)")
+
+
+def generation_scaling(config_name: str, n: int, repeats: int = 2) -> float:
+    """Throughput of two processes making the same n examples at once, over one process's, best
+    of `repeats`: what the cores give the examples themselves, without Beam."""
+    def seconds(k: int) -> float:
+        procs = [subprocess.Popen([sys.executable, "-c", _MAKE, config_name, str(n)],
+                                  stdout=subprocess.PIPE, text=True) for _ in range(k)]
+        return max(float(p.communicate()[0].split()[-1]) for p in procs)
+    one = min(seconds(1) for _ in range(repeats))
+    two = min(seconds(2) for _ in range(repeats))
+    return 2 * one / two
+
+
 def worker_peak_memory(config_name: str, n: int) -> float:
     """Peak resident memory (MiB) of a fresh process that makes n examples of the config."""
     code = ("import resource, lens_tfds\n"
@@ -168,7 +187,9 @@ def main(argv=None):
     two = beam_throughput(args.scaling_config, args.scaling, 2)
     print(f"Beam build of {args.scaling_config} (marginal, start-up excluded): 1 worker {one:.1f} img/s, "
           f"2 workers {two:.1f} img/s ({two / one:.2f}x; two plain CPU-bound processes here: "
-          f"{cpu_scaling():.2f}x); 100,000 images at 2 workers: {100_000 / two / 60:.0f} min")
+          f"{cpu_scaling():.2f}x, two processes making {args.scaling_config} examples without Beam: "
+          f"{generation_scaling(args.scaling_config, 1000):.2f}x); 100,000 images at 2 workers: "
+          f"{100_000 / two / 60:.0f} min")
     if args.full:
         for workers in (1, 2):
             t0 = time.perf_counter()
