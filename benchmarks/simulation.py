@@ -11,9 +11,9 @@ the pixel grid), the two speed-ups, and the error of each against the converged 
 (RMS over the image). Each cost is the best of 3 timings of that example (the VM's speed drifts
 with its neighbours' load; both paths are timed alike, one right after the other). Then the
 Beam build throughput with 1 and 2 worker processes (marginal: builds of --scaling and of a
-tenth of it per split, each the best of two) beside what two processes gain without Beam, with --full the wall time of whole full-size
-builds, the peak memory of a worker, and the separable against the dense Cholesky sampler of
-the correlated noise.
+tenth of it per split, each the best of two) beside what two processes gain without Beam, with
+--full the wall time of whole full-size builds, the peak memory of a worker, and the separable
+against the dense Cholesky sampler of the correlated noise.
 """
 from __future__ import annotations
 
