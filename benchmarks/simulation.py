@@ -196,7 +196,7 @@ def main(argv=None):
             try:
                 beam_seconds(args.scaling_config, None, workers)
                 outcome = "whole"
-            except subprocess.CalledProcessError as err:  # a short split, or one worker's 2 GB message
+            except subprocess.CalledProcessError as err:  # a short split, or a failed pipeline
                 lines = [line for line in err.stderr.decode(errors="replace").splitlines()
                          if "incomplete build" in line or "exceeds GRPC limit" in line]
                 outcome = "failed: " + (lines[-1].split("Error: ")[-1][:120] if lines else f"exit {err.returncode}")

@@ -8,7 +8,7 @@
 # (2 replicas x 64 = 128 images a step, closer to the paper's 64 per GPU on several GPUs).
 #
 # Builds run through Beam's local runner, one config at a time, with BUILD_WORKERS worker
-# processes (default 2; a full config needs at least 2, README "Datasets").
+# processes (default 2).
 #
 # Expected time, from measured rates (README "Benchmarks", docs/RESULTS.md): on 2 CPU cores
 # about 7 min to build each config, so about 30 min for the four; training at about
