@@ -99,12 +99,20 @@ def beam_throughput(config_name: str, n: int, workers: int, repeats: int = 2) ->
 _SPIN = "import time\nt = time.perf_counter()\ns = 0\nfor i in range(10_000_000): s += i * i\nprint(time.perf_counter() - t)"
 
 
+def _two_over_one(args: list[str], repeats: int) -> float:
+    """Throughput of two processes running `python args` at once over one's, each timing the
+    best of `repeats`; every process prints the seconds its work took as its last word."""
+    def seconds(k: int) -> float:
+        procs = [subprocess.Popen([sys.executable, *args], stdout=subprocess.PIPE, text=True) for _ in range(k)]
+        return max(float(p.communicate()[0].split()[-1]) for p in procs)
+    one = min(seconds(1) for _ in range(repeats))
+    two = min(seconds(2) for _ in range(repeats))
+    return 2 * one / two
+
+
 def cpu_scaling() -> float:
     """Throughput of two pure-Python processes at once over one: what the cores allow."""
-    one = float(subprocess.run([sys.executable, "-c", _SPIN], capture_output=True, text=True).stdout)
-    procs = [subprocess.Popen([sys.executable, "-c", _SPIN], stdout=subprocess.PIPE, text=True) for _ in range(2)]
-    two = max(float(p.communicate()[0]) for p in procs)
-    return 2 * one / two
+    return _two_over_one(["-c", _SPIN], repeats=1)
 
 
 _MAKE = ("import sys, time, threadpoolctl, lens_tfds\nthreadpoolctl.threadpool_limits(1, 'blas')\n"
@@ -117,13 +125,7 @@ _MAKE = ("import sys, time, threadpoolctl, lens_tfds\nthreadpoolctl.threadpool_l
 def generation_scaling(config_name: str, n: int, repeats: int = 2) -> float:
     """Throughput of two processes making the same n examples at once, over one process's, best
     of `repeats`: what the cores give the examples themselves, without Beam."""
-    def seconds(k: int) -> float:
-        procs = [subprocess.Popen([sys.executable, "-c", _MAKE, config_name, str(n)],
-                                  stdout=subprocess.PIPE, text=True) for _ in range(k)]
-        return max(float(p.communicate()[0].split()[-1]) for p in procs)
-    one = min(seconds(1) for _ in range(repeats))
-    two = min(seconds(2) for _ in range(repeats))
-    return 2 * one / two
+    return _two_over_one(["-c", _MAKE, config_name, str(n)], repeats)
 
 
 def worker_peak_memory(config_name: str, n: int) -> float:
@@ -166,7 +168,7 @@ def main(argv=None):
     parser.add_argument("--scaling_config", default="nsub_p01")
     parser.add_argument("--full", action="store_true",
                         help="also time whole full-size builds (100,000 images) of the scaling config with 1 and "
-                             "2 workers (about 17 min)")
+                             "2 workers (about 25 min)")
     args = parser.parse_args(argv)
     # BLAS on one thread, as every build process runs it (`lens_tfds.example.keyed_example`): the
     # renderer's 79 x 79 products gain nothing from a second thread, whose spinning on the other

@@ -10,9 +10,9 @@ whole chunks of examples vanish (measured on apache-beam 2.78 with 2 workers: 7,
 of 80,000 30-kB elements, and 0 - 3,248 of 40,000; a full nsub_p01 build wrote 55,935 of its
 80,000 training examples). The same timed flush also failed one-worker builds of a full
 config: it handed on the 2.4 GB training split in one piece, and Beam refuses a flush past
-2 GB. With size-based flushing only (Beam's own default on the SDK
-side) the runner writes a stage's input whole and sends it when it closes the stream, as it
-already did whenever the writes ended within the first second.
+2 GB. With size-based flushing only (Beam's own default on the SDK side) the runner writes a
+stage's input whole and sends it when it closes the stream, as it already did whenever the
+writes ended within the first second.
 """
 from __future__ import annotations
 
