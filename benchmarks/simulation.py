@@ -11,20 +11,21 @@ the pixel grid), the two speed-ups, and the error of each against the converged 
 (RMS over the image). Each cost is the best of 3 timings of that example (the VM's speed drifts
 with its neighbours' load; both paths are timed alike, one right after the other). Then the
 Beam build throughput with 1 and 2 worker processes (marginal: builds of --scaling and of a
-tenth of it per split, each the best of two) beside what two processes gain without Beam, with
---full the wall time of whole full-size builds, the peak memory of a worker, and the separable
-against the dense Cholesky sampler of the correlated noise.
+tenth of it per split, each the best of two) beside what two processes gain without Beam, and
+where the time of the larger build goes (`benchmarks/beam_phases.py`: start-up, the stages that
+make the examples, TFDS's writer stages), with --full the same for whole full-size builds, the
+peak memory of a worker, and the separable against the dense Cholesky sampler of the correlated
+noise.
 """
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import platform
 import resource
-import shutil
 import subprocess
 import sys
-import tempfile
 import time
 
 import numpy as np
@@ -70,30 +71,39 @@ def compare(config_name: str, n: int, repeats: int = 3) -> dict:
                 err_plain=np.array(err_plain))
 
 
-def beam_seconds(config_name: str, n: int | None, workers: int) -> float:
-    """Wall time (s) of `tfds build` through Beam with `workers` processes, n examples per split
-    (None: the full config). A build that fails (an incomplete split among them) raises."""
-    d = tempfile.mkdtemp()
-    try:
-        cmd = ["tfds", "build", "lens_tfds/substructure", "--config", config_name, "--data_dir", d,
-               "--beam_pipeline_options=runner=FnApiRunner,direct_running_mode=multi_processing,"
-               f"direct_num_workers={workers}"] + ([f"--max_examples_per_split={n}"] if n else [])
-        t0 = time.perf_counter()
-        subprocess.run(cmd, check=True, capture_output=True, cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-        return time.perf_counter() - t0
-    finally:
-        shutil.rmtree(d, ignore_errors=True)
+_PHASES = os.path.join(os.path.dirname(os.path.abspath(__file__)), "beam_phases.py")
 
 
-def beam_throughput(config_name: str, n: int, workers: int, repeats: int = 2) -> float:
+def beam_build(config_name: str, n: int | None, workers: int) -> dict:
+    """Seconds of one Beam build with `workers` processes, n examples per split (None: the full
+    config), in a fresh process as `tfds build` runs it: {total, setup, generation, writer} (see
+    `benchmarks/beam_phases.py`). A build that fails (an incomplete split among them) raises."""
+    out = subprocess.run([sys.executable, _PHASES, "--config", config_name, "--workers", str(workers)]
+                         + ([f"--n={n}"] if n else []), check=True, capture_output=True, text=True,
+                         cwd=os.path.dirname(os.path.dirname(_PHASES))).stdout
+    return json.loads(out.splitlines()[-1])
+
+
+def beam_throughput(config_name: str, n: int, workers: int, repeats: int = 2) -> tuple[float, dict]:
     """Marginal images per second of a Beam build: the extra images of a build of n examples per
     split over one of n / 10, divided by the extra time, so that start-up (imports, the workers'
     TensorFlow import at their first shard) does not count. Each build is timed `repeats` times
-    and the least time kept, as for the costs above."""
+    and the least time kept, as for the costs above. Also returns the phases of that fastest
+    build of n per split."""
     small = max(n // 10, 1)
-    extra = (min(beam_seconds(config_name, n, workers) for _ in range(repeats))
-             - min(beam_seconds(config_name, small, workers) for _ in range(repeats)))
-    return 3 * (n - small) / extra
+    big = min((beam_build(config_name, n, workers) for _ in range(repeats)), key=lambda p: p["total"])
+    extra = big["total"] - min(beam_build(config_name, small, workers)["total"] for _ in range(repeats))
+    return 3 * (n - small) / extra, big
+
+
+def phase_line(label: str, one: dict, two: dict) -> str:
+    """A 1- and a 2-worker build's phases (s, `beam_build`) side by side with each one's ratio, and
+    the most the whole build could gain were its example-making stages to scale by exactly 2
+    while the rest took what it took with 2 workers."""
+    parts = ", ".join(f"{k} {one[k]:.0f} / {two[k]:.0f} s ({one[k] / two[k]:.2f}x)"
+                      for k in ("setup", "generation", "writer", "total"))
+    best = one["total"] / (two["setup"] + one["generation"] / 2 + two["writer"])
+    return f"{label}, 1 / 2 workers: {parts}; at most {best:.2f}x with generation at exactly 2x"
 
 
 _SPIN = "import time\nt = time.perf_counter()\ns = 0\nfor i in range(10_000_000): s += i * i\nprint(time.perf_counter() - t)"
@@ -185,25 +195,27 @@ def main(argv=None):
               f"{r['plain'].sum() / r['ours'].sum():8.1f} {r['plain'].sum() / r['render'].sum():8.1f} "
               f"{r['err_ours'].mean():5.3f} [{r['err_ours'].max():.3f}] "
               f"{r['err_plain'].mean():5.2f} [{r['err_plain'].max():.2f}]", flush=True)
-    one = beam_throughput(args.scaling_config, args.scaling, 1)
-    two = beam_throughput(args.scaling_config, args.scaling, 2)
+    (one, one_phases), (two, two_phases) = (beam_throughput(args.scaling_config, args.scaling, w) for w in (1, 2))
     print(f"Beam build of {args.scaling_config} (marginal, start-up excluded): 1 worker {one:.1f} img/s, "
           f"2 workers {two:.1f} img/s ({two / one:.2f}x; two plain CPU-bound processes here: "
           f"{cpu_scaling():.2f}x, two processes making {args.scaling_config} examples without Beam: "
           f"{generation_scaling(args.scaling_config, 1000):.2f}x); 100,000 images at 2 workers: "
           f"{100_000 / two / 60:.0f} min")
+    print(phase_line(f"phases of the fastest build of {args.scaling} per split", one_phases, two_phases))
     if args.full:
+        phases = {}
         for workers in (1, 2):
-            t0 = time.perf_counter()
             try:
-                beam_seconds(args.scaling_config, None, workers)
-                outcome = "whole"
+                phases[workers] = beam_build(args.scaling_config, None, workers)
+                outcome = f"{phases[workers]['total'] / 60:.1f} min, whole"
             except subprocess.CalledProcessError as err:  # a short split, or a failed pipeline
-                lines = [line for line in err.stderr.decode(errors="replace").splitlines()
+                lines = [line for line in err.stderr.splitlines()
                          if "incomplete build" in line or "exceeds GRPC limit" in line]
                 outcome = "failed: " + (lines[-1].split("Error: ")[-1][:120] if lines else f"exit {err.returncode}")
-            print(f"full-size Beam build of {args.scaling_config} (100,000 images), {workers} worker(s): "
-                  f"{(time.perf_counter() - t0) / 60:.1f} min, {outcome}", flush=True)
+            print(f"full-size Beam build of {args.scaling_config} (100,000 images), {workers} worker(s): {outcome}",
+                  flush=True)
+        if len(phases) == 2:
+            print(phase_line("phases of the full-size builds", phases[1], phases[2]))
     print(f"peak memory of one worker making 40 fsub_p01 examples: {worker_peak_memory('fsub_p01', 40):.0f} MiB")
     setup, dense, separable = correlated_noise_speed()
     print(f"correlated noise: dense 6241 x 6241 Cholesky {setup:.1f} s set-up and {dense:.1f} ms a sample; "
