@@ -54,6 +54,9 @@ def timed_build(config_name: str, n: int | None, workers: int) -> dict:
         shutil.rmtree(data_dir, ignore_errors=True)
     # The builder names its example-making stage "Simulate <split>".
     making = [(a, b) for a, b, name in bundles if "Simulate" in name]
+    if not making:
+        raise RuntimeError("no bundle of a stage named 'Simulate <split>' ran: the builder's stage names "
+                           "changed, or Beam's FnApiRunner no longer runs bundles through _execute_bundle")
     first, last = min(a for a, _ in making), max(b for _, b in making)
     return {"total": end - t0, "setup": first - t0, "generation": last - first, "writer": end - last}
 
