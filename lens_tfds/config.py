@@ -1,4 +1,5 @@
-"""Dataset variants: one frozen dataclass per variant and the table of the 12 paper configs.
+"""Dataset variants: one frozen dataclass per variant and the table of the 12 paper configs
+and one extra.
 
 Every number that defines an image lives here, in the units the simulator uses (arcsec, M_sun,
 seconds), so a variant is fully described by its config and nothing else.
@@ -8,6 +9,7 @@ from __future__ import annotations
 import dataclasses
 
 POPULATIONS = ("single", "nsub", "fsub", "anywhere")
+AMP_UNITS = ("pixel", "arcsec2")
 SPLITS = {"train": 0.8, "validation": 0.1, "test": 0.1}
 
 
@@ -29,6 +31,11 @@ class VariantConfig:
     theta_E: float = 1.0  # arcsec, SIE Einstein radius
     psf_fwhm: float = 0.07  # arcsec
     exposure_time: float = 1000.0  # s
+    # Each clump's amplitude (Sersic surface brightness at R_sersic), in `source_amp_unit`:
+    # "pixel" is counts/s per pixel area, the paper's "unity ... integrated over units of an
+    # angle squared"; "arcsec2" is counts/s/arcsec^2, lenstronomy's unit since 0.6.0.
+    source_amp: float = 1.0
+    source_amp_unit: str = "pixel"
     concentration: float = 15.0
     m_min: float = 1e6  # M_sun
     m_split: float = 1e9  # M_sun, boundary of the two m_high halves
@@ -64,6 +71,10 @@ class VariantConfig:
                 f"got {self.m_min:g} < {low:g} < {self.m_split:g} < {high:g}")
         if self.num_examples < 10 or self.num_examples % 20:
             problems.append(f"num_examples = {self.num_examples} must be a positive multiple of 20")
+        if self.source_amp_unit not in AMP_UNITS:
+            problems.append(f"source_amp_unit {self.source_amp_unit!r} is not one of {AMP_UNITS}")
+        if not self.source_amp > 0:
+            problems.append(f"source_amp = {self.source_amp} must be positive")
         if self.psf_fwhm <= 0 or self.exposure_time <= 0:
             problems.append("psf_fwhm and exposure_time must be positive")
         if problems:
@@ -73,6 +84,13 @@ class VariantConfig:
     def pixel_scale(self) -> float:
         """Pixel side in arcsec."""
         return self.fov / self.num_pixels
+
+    @property
+    def lenstronomy_amp(self) -> float:
+        """A clump's amplitude in lenstronomy's units, counts/s/arcsec^2 at R_sersic."""
+        if self.source_amp_unit == "pixel":
+            return self.source_amp / self.pixel_scale ** 2
+        return self.source_amp
 
     @property
     def split_sizes(self) -> dict[str, int]:
@@ -90,6 +108,10 @@ CONFIGS: dict[str, VariantConfig] = {
     name: VariantConfig(name=name, population=pop, p=p, correlation_length=L)
     for name, pop, p, L in _TABLE
 }
+# Not in the paper: nsub_p01's lenses at builder 1.x's brightness (amp 1 per arcsec^2, 250 times
+# fainter), an axis of sensitivity against source brightness.
+CONFIGS["nsub_p01_dim"] = VariantConfig(name="nsub_p01_dim", population="nsub", p=0.01,
+                                        source_amp=1.0, source_amp_unit="arcsec2")
 
 
 def get_config(name: str) -> VariantConfig:

@@ -45,5 +45,5 @@ def draw_source(rng: np.random.Generator, config: VariantConfig) -> dict[str, np
         "e2": e[:, 1],
         "center_x": centers[:, 0],
         "center_y": centers[:, 1],
-        "amp": np.ones(n),
+        "amp": np.full(n, config.lenstronomy_amp),
     }

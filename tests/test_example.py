@@ -122,3 +122,17 @@ def test_bad_requests_are_refused():
         lens_tfds.generate_example("nsub_p01", "dev", 0)
     with pytest.raises(ValueError, match="out of range"):
         lens_tfds.generate_example("nsub_p01", "train", -1)
+
+
+def test_dim_config_holds_the_same_lenses_250_times_fainter():
+    bright = lens_tfds.generate_example("nsub_p01", "train", 3)
+    dim = lens_tfds.generate_example("nsub_p01_dim", "train", 3)
+    for group in ("lens", "subhalos"):
+        for key in bright[group]:
+            np.testing.assert_array_equal(bright[group][key], dim[group][key])
+    np.testing.assert_allclose(bright["source"]["amp"], 249.64, rtol=1e-6)
+    np.testing.assert_array_equal(dim["source"]["amp"], 1.0)
+    ratio = lens_tfds.render_noiseless(bright) / lens_tfds.render_noiseless(dim)
+    np.testing.assert_allclose(ratio, 249.64, rtol=1e-6)  # the renderer is linear in amp
+    # Poisson noise is relatively 250x ** 0.5 smaller: the ideal observer sees far more.
+    assert bright["delta_chi2"] > 50 * dim["delta_chi2"] > 0

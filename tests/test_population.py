@@ -86,7 +86,10 @@ def test_source_distributions():
     assert e.max() <= 0.4
     # uniform over the disk |e| <= 0.4: |e|^2 / 0.16 is uniform
     assert stats.kstest(e**2 / 0.16, "uniform").pvalue > 1e-3
-    assert np.all(cat["amp"] == 1)
+    # amp 1 per pixel: 1 / (5" / 79)^2 = 249.64 counts/s/arcsec^2 in lenstronomy's units.
+    np.testing.assert_allclose(cat["amp"], 249.64, rtol=1e-12)
+    dim = source.draw_source(np.random.default_rng(6), CONFIGS["nsub_p01_dim"])
+    np.testing.assert_array_equal(dim["amp"], 1.0)
     single = [d for d in draws if len(d["amp"]) == 1]
     assert all(d["center_x"][0] == 0 and d["center_y"][0] == 0 for d in single)
     offsets = np.concatenate([np.stack([d["center_x"], d["center_y"]], 1) for d in draws if len(d["amp"]) > 1])
@@ -116,6 +119,8 @@ def test_uniform_positions_cover_the_field():
     (dict(num_pixels=0), "num_pixels"),
     (dict(m_range=(1e8, 1e12), m_min=1e9), "m_high inside the mass function"),
     (dict(population="clusters"), "population"),
+    (dict(source_amp_unit="jansky"), "source_amp_unit 'jansky'"),
+    (dict(source_amp=0.0), "source_amp = 0.0"),
 ])
 def test_impossible_configs_are_refused(change, message):
     with pytest.raises(ValueError, match=message):
@@ -125,7 +130,8 @@ def test_impossible_configs_are_refused(change, message):
 def test_unknown_config_names_the_known_ones():
     with pytest.raises(ValueError, match="unknown config 'nsub_p02'.*nsub_p01"):
         get_config("nsub_p02")
-    assert len(CONFIGS) == 12 and isinstance(CONFIGS["single_p10_l010"], VariantConfig)
+    assert len(CONFIGS) == 13 and isinstance(CONFIGS["single_p10_l010"], VariantConfig)
+    assert CONFIGS["nsub_p01_dim"].lenstronomy_amp == 1.0  # the 12 paper configs and one extra
     assert CONFIGS["single_p10_l005"].correlation_length == 0.05
 
 

@@ -44,7 +44,7 @@ def check_split_sizes(sizes: dict[str, int], max_examples: int | None, written: 
 class Builder(tfds.core.GeneratorBasedBuilder):
     """Simulated strong-lens images, macro-only (label 0) and with subhalos (label 1)."""
 
-    VERSION = tfds.core.Version("1.5.0")
+    VERSION = tfds.core.Version("2.0.0")
     RELEASE_NOTES = {
         "1.0.0": "First release: the 12 variants of Diaz Rivero & Dvorkin (2019).",
         "1.1.0": "Faster renderer: supersampling 2 -> 4 -> 8 refined per pixel by an error estimate, "
@@ -74,10 +74,13 @@ class Builder(tfds.core.GeneratorBasedBuilder):
                  "average and at most 0.11 over 160 examples (1.4.0: 0.03 and 0.3). The light-subhalo "
                  "field on nodes every 5 pixels; fsub batches sized by the mass function's closed-form "
                  "mean. Macro models, sources and subhalo catalogs differ from 1.4.0's.",
+        "2.0.0": "Source clumps at amp 1 per pixel, the paper's unit (249.64 counts/s/arcsec^2, 250 times "
+                 "brighter); the extra config nsub_p01_dim keeps 1.5.0's brightness.",
     }
     BUILDER_CONFIGS = [
         SubstructureConfig(name=v.name, variant=v, description=(
-            f"population={v.population}, p={v.p:g}, correlation length={v.correlation_length:g} arcsec"))
+            f"population={v.population}, p={v.p:g}, correlation length={v.correlation_length:g} arcsec, "
+            f"source amp {v.source_amp:g} per {v.source_amp_unit}"))
         for v in config_lib.CONFIGS.values()
     ]
 
