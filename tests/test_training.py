@@ -58,18 +58,69 @@ def test_quarter_turn_is_rot90_and_zero_turn_is_identity():
     np.testing.assert_array_equal(data.rotate(images, np.zeros(3)).numpy(), images)
 
 
-def test_rotation_matches_tensorflows_nearest_reflect_transform():
+def _turns(angles, centre=39.0):
+    """TensorFlow's and Pillow's affine coefficients for rotations about the centre pixel."""
+    cos, sin, c = np.cos(angles), np.sin(angles), centre
+    return cos, sin, c - c * cos + c * sin, c - c * sin - c * cos
+
+
+@pytest.mark.parametrize("interpolation", ["NEAREST", "BILINEAR"])
+def test_rotation_matches_tensorflows_reflect_transform(interpolation):
     rng = np.random.default_rng(2)
     images = rng.normal(size=(16, 79, 79, 1)).astype("float32")
     angles = rng.uniform(0, 2 * math.pi, 16).astype("float32")
-    cos, sin, c = np.cos(angles), np.sin(angles), 39.0
-    transforms = np.stack([cos, -sin, c - c * cos + c * sin, sin, cos, c - c * sin - c * cos,
-                           0 * cos, 0 * cos], axis=1)
+    cos, sin, x0, y0 = _turns(angles)
+    transforms = np.stack([cos, -sin, x0, sin, cos, y0, 0 * cos, 0 * cos], axis=1)
     reference = tf.raw_ops.ImageProjectiveTransformV3(
         images=images, transforms=transforms, output_shape=[79, 79], fill_value=0.0,
-        interpolation="NEAREST", fill_mode="REFLECT").numpy()
-    # Equal but for rounding at exact half-pixel ties.
-    assert np.mean(data.rotate(images, angles).numpy() != reference) < 1e-4
+        interpolation=interpolation, fill_mode="REFLECT").numpy()
+    ours = data.rotate(images, angles, interpolation.lower()).numpy()
+    if interpolation == "NEAREST":  # equal but for rounding at exact half-pixel ties
+        assert np.mean(ours != reference) < 1e-4
+    else:
+        np.testing.assert_allclose(ours, reference, atol=2e-4)
+
+
+def test_bicubic_rotation_matches_pillow_and_keys_kernel_keeps_quadratics():
+    from PIL import Image
+
+    rng = np.random.default_rng(3)
+    image = rng.normal(size=(79, 79)).astype("float32")
+    angle = 0.7
+    # Pillow's affine transforms use the cubic kernel with a = -1 and pixel centres at +0.5.
+    cos, sin, x0, y0 = _turns(angle)
+    coeffs = (cos, -sin, x0 + 0.5 - 0.5 * (cos - sin), sin, cos, y0 + 0.5 - 0.5 * (sin + cos))
+    pillow = np.asarray(Image.fromarray(image, mode="F").transform(
+        (79, 79), Image.AFFINE, coeffs, resample=Image.BICUBIC))
+    ours = data._make_transform("bicubic", cubic_a=-1.0)(
+        tf.constant(image[None, ..., None]), tf.constant([angle], tf.float32), tf.constant([False]))
+    inner = (slice(20, 59),) * 2  # Pillow fills outside the square differently
+    np.testing.assert_allclose(ours.numpy()[0, ..., 0][inner], pillow[inner], atol=2e-5)
+    # With a = -0.5 (the one rotate uses) a quadratic surface comes back exactly.
+    r, c = np.meshgrid(np.arange(79) - 39.0, np.arange(79) - 39.0, indexing="ij")
+    quad = (0.3 * r ** 2 - 0.2 * r * c + 0.1 * c ** 2 + r).astype("float32")
+    turned = data.rotate(quad[None, ..., None], [angle], "bicubic").numpy()[0, ..., 0]
+    rs, cs = math.sin(angle) * c + math.cos(angle) * r, math.cos(angle) * c - math.sin(angle) * r
+    expected = 0.3 * rs ** 2 - 0.2 * rs * cs + 0.1 * cs ** 2 + rs
+    np.testing.assert_allclose(turned[inner], expected[inner], rtol=1e-4, atol=2e-3)
+
+
+def test_d4_gives_the_eight_exact_symmetries_with_equal_frequency():
+    image = np.random.default_rng(4).normal(size=(79, 79)).astype("float32")
+    symmetries = [np.rot90(m, k) for m in (image, image[:, ::-1]) for k in range(4)]
+    batch = np.repeat(image[None, ..., None], 800, axis=0)
+    out = data.augment(tf.constant(batch), tf.constant([7, 8], tf.int64), "d4").numpy()[..., 0]
+    which = [next(i for i, s in enumerate(symmetries) if np.array_equal(o, s)) for o in out]
+    counts = np.bincount(which, minlength=8)
+    assert counts.min() > 60, counts  # each of the 8 about 100 times
+    np.testing.assert_array_equal(data.augment(tf.constant(batch), tf.constant([7, 8], tf.int64), "none"), batch)
+
+
+def test_unknown_augmentation_and_interpolation_are_refused(data_dir):
+    with pytest.raises(data.DataError, match="augmentation 'spin'"):
+        data.get_dataset(CONFIG, data_dir, "train", 8, True, augmentation="spin")
+    with pytest.raises(ValueError, match="interpolation 'cubic'"):
+        data.rotate(np.zeros((1, 79, 79, 1), np.float32), [0.1], "cubic")
 
 
 def test_rotation_keeps_pixel_values_and_fills_corners_by_reflection():
@@ -95,30 +146,38 @@ def test_validation_pipeline_is_raw_and_deterministic(data_dir):
         np.testing.assert_array_equal(np.concatenate([b[1] for b in batches]), labels)
 
 
-def test_training_pipeline_rotates_every_image_every_epoch(data_dir):
+@pytest.mark.parametrize("augmentation", ["d4", "rotate"])
+def test_training_pipeline_transforms_every_image_every_epoch(data_dir, augmentation):
     images, labels = raw_split(data_dir, "train")
     centres = {float(c): i for i, c in enumerate(images[:, 39, 39, 0])}
     assert len(centres) == len(images)  # centre pixels identify the examples
-    ds = data.get_dataset(CONFIG, data_dir, "train", batch_size=8, training=True, seed=3)
+    ds = data.get_dataset(CONFIG, data_dir, "train", batch_size=8, training=True, seed=3,
+                          augmentation=augmentation)
 
     def epoch():
-        x = np.concatenate([b[0] for b in ds.as_numpy_iterator()])
-        y = np.concatenate([b[1] for b in ds.as_numpy_iterator()])
-        return x, y
+        return np.concatenate([b[0] for b in ds.as_numpy_iterator()])
 
-    first, _ = epoch()
-    second, _ = epoch()
+    first, second = epoch(), epoch()
     assert first.shape == images.shape
     for x in (first, second):
-        order = [centres[float(c)] for c in x[:, 39, 39, 0]]
+        # Every rotation keeps the centre pixel (bicubic to rounding), so it names the example.
+        order = [min(centres, key=lambda c: abs(c - v)) for v in x[:, 39, 39, 0]]
+        order = [centres[c] for c in order]
         assert sorted(order) == list(range(len(images)))  # each example once per epoch
+        changed = 0
         for k, i in enumerate(order):
-            assert not np.array_equal(x[k], images[i])  # rotated, not the raw image
+            if augmentation == "d4":  # one of the 8 symmetries, exactly
+                img = images[i, ..., 0]
+                assert any(np.array_equal(x[k, ..., 0], np.rot90(m, t)) for m in (img, img[:, ::-1])
+                           for t in range(4))
+            changed += not np.array_equal(x[k], images[i])
             # A rotation keeps the radial brightness profile (the Einstein ring and the arcs).
             assert np.corrcoef(radial_profile(x[k]), radial_profile(images[i]))[0, 1] > 0.95
-    assert not np.array_equal(first, second)  # new shuffles and angles each epoch
+        assert changed >= len(images) - 6  # the identity is 1 of the 8 symmetries
+    assert not np.array_equal(first, second)  # new shuffles and transforms each epoch
     # The seed fixes everything: a fresh pipeline repeats the first epoch exactly.
-    again = data.get_dataset(CONFIG, data_dir, "train", batch_size=8, training=True, seed=3)
+    again = data.get_dataset(CONFIG, data_dir, "train", batch_size=8, training=True, seed=3,
+                             augmentation=augmentation)
     np.testing.assert_array_equal(np.concatenate([b[0] for b in again.as_numpy_iterator()]), first)
 
 

@@ -1,22 +1,21 @@
-"""tf.data input pipeline: `tfds.load` -> (image, label) batches, rotations, class weights.
+"""tf.data input pipeline: `tfds.load` -> (image, label) batches, augmentation, class weights.
 
-Training batches are shuffled and every image is rotated by its own uniform angle in
-[0, 2 pi) on every epoch; validation and test batches are neither shuffled nor rotated.
+Training batches are shuffled and every image is transformed anew each epoch by the chosen
+augmentation (`AUGMENTATIONS`); validation and test batches are neither shuffled nor transformed.
 
-Rotation fill choice. A rotated square leaves its four corners without source pixels. They are
-filled by *reflection* across the image edge, with *nearest-neighbour* sampling, so that:
-  * every output pixel is an observed pixel value: the noise keeps its distribution (bilinear
-    interpolation would average neighbours and lower the white-noise variance by up to 4x,
-    making rotated training images look less noisy than the unrotated validation images);
-  * the corners stay noisy like the rest of the sky instead of turning into zero-valued
-    triangles that never occur in validation, test or real images.
-The arcs (Einstein radius 1 arcsec in a 5 arcsec field) lie inside the inscribed circle, so the
-fill only ever shows sky noise and the faint outskirts of the source. Rotation is about the
-centre pixel (39, 39), which therefore keeps its value exactly.
+- `d4` (the default): one of the 8 exact symmetries of the square pixel grid (quarter turns and
+  reflections). Every output pixel is an input pixel, so the arcs and the noise are untouched.
+- `rotate`: a uniform angle in [0, 2 pi), as the paper does, resampled by `ROTATE_INTERPOLATION`.
+- `d4_rotate`: a random reflection, then a uniform angle: every rotation and reflection.
+- `none`: the images as stored.
+Why d4 is the default and which interpolation `rotate` uses: docs/RESULTS.md, "Augmentation"
+(`python benchmarks/rotation.py`).
 
-Reproducibility: the angles come from stateless random ops seeded per batch from
-`tf.data.Dataset.random(seed)`, so a seed fixes them whatever the parallelism
-(`keras.layers.RandomRotation` with `num_parallel_calls` does not).
+Corners that a rotation brings in from outside the square are filled by reflection across the
+edge, so they stay noisy sky like the rest of the image. Rotation is about the centre pixel.
+
+Reproducibility: the transforms come from stateless random ops seeded per batch from
+`tf.data.Dataset.random(seed)`, so a seed fixes them whatever the parallelism.
 """
 from __future__ import annotations
 
@@ -83,59 +82,113 @@ def load_split(config_name: str, data_dir: str, split: str, shuffle_files: bool 
         as_supervised=True, read_config=tfds.ReadConfig(shuffle_seed=seed, try_autocache=False))
 
 
-def rotate(images, angles) -> tf.Tensor:
-    """Returns a batch (B, H, W, C) of square images rotated by per-image `angles` (B,) in
-    radians about the centre pixel, in the sense of `np.rot90` (a quarter turn is exactly
-    `np.rot90(images, 1, axes=(1, 2))`), with nearest-neighbour sampling and reflect fill.
+AUGMENTATIONS = ("d4", "rotate", "d4_rotate", "none")
+DEFAULT_AUGMENTATION = "d4"
+INTERPOLATIONS = ("nearest", "bilinear", "bicubic")
+ROTATE_INTERPOLATION = "bicubic"
 
-    The same pixels as `tf.raw_ops.ImageProjectiveTransformV3(interpolation="NEAREST",
-    fill_mode="REFLECT")` (but for rounding at exact half-pixel ties, a few pixels in 10^5),
-    written as one XLA-compiled gather: about 5x faster on CPU, which
-    keeps the input pipeline well ahead of the model.
+
+def rotate(images, angles, interpolation: str = "nearest", flips=None) -> tf.Tensor:
+    """Returns a batch (B, H, W, C) of square images, each first reflected left-right where
+    `flips` (B,) is true, then rotated by its angle (B,) in radians about the centre pixel, in
+    the sense of `np.rot90` (a quarter turn is exactly `np.rot90(images, 1, axes=(1, 2))`).
+
+    interpolation: "nearest" (every output pixel an input pixel), "bilinear" or "bicubic" (Keys'
+    cubic convolution, a = -0.5); outside the square the input is continued by reflection.
+    Nearest and bilinear give the pixels of `tf.raw_ops.ImageProjectiveTransformV3` with
+    fill_mode="REFLECT" (tested); as one XLA-compiled gather it is about 5x faster on CPU.
     """
     images = tf.convert_to_tensor(images, tf.float32)
     n = images.shape[1]
     if n is None or n != images.shape[2] or images.shape[3] is None:
         raise ValueError(f"rotate needs square images of static size, got shape {images.shape}")
-    return _rotate(images, tf.cast(angles, tf.float32))
+    if interpolation not in INTERPOLATIONS:
+        raise ValueError(f"interpolation {interpolation!r} is not one of {INTERPOLATIONS}")
+    angles = tf.cast(angles, tf.float32)
+    flips = tf.zeros_like(angles, tf.bool) if flips is None else tf.cast(flips, tf.bool)
+    return _TRANSFORMS[interpolation](images, angles, flips)
 
 
-@tf.function(jit_compile=True)
-def _rotate(images, angles):
-    n, channels = images.shape[1], images.shape[3]
-    centre = (n - 1) / 2.0
-    rows, cols = np.meshgrid(np.arange(n) - centre, np.arange(n) - centre, indexing="ij")
-    cols = tf.constant(cols.reshape(1, -1), tf.float32)
-    rows = tf.constant(rows.reshape(1, -1), tf.float32)
-    cos, sin = tf.cos(angles)[:, None], tf.sin(angles)[:, None]
-    # Output pixel (row, col) samples the input at the inversely rotated position.
-    src_col = tf.cast(tf.round(cos * cols - sin * rows + centre), tf.int32)
-    src_row = tf.cast(tf.round(sin * cols + cos * rows + centre), tf.int32)
-
-    def reflect(i):  # ... c b a | a b c ... x y z | z y x ...: the edge pixel repeats
-        i = tf.math.floormod(i, 2 * n)
-        return tf.where(i >= n, 2 * n - 1 - i, i)
-
-    batch = tf.shape(images)[0]
-    index = reflect(src_row) * n + reflect(src_col) + tf.range(batch)[:, None] * (n * n)
-    pixels = tf.reshape(images, [-1, channels])
-    return tf.reshape(tf.gather(pixels, index), tf.shape(images))
+def _taps(position, interpolation, cubic_a):
+    """(integer offsets, weights) of the 1-d interpolation kernel at real `position` (pixels)."""
+    if interpolation == "nearest":
+        return [tf.cast(tf.round(position), tf.int32)], [None]
+    base = tf.floor(position)
+    t = position - base
+    base = tf.cast(base, tf.int32)
+    if interpolation == "bilinear":
+        return [base, base + 1], [1 - t, t]
+    a = cubic_a
+    w = [((a * (t + 1) - 5 * a) * (t + 1) + 8 * a) * (t + 1) - 4 * a,
+         ((a + 2) * t - (a + 3)) * t * t + 1,
+         ((a + 2) * (1 - t) - (a + 3)) * (1 - t) * (1 - t) + 1]
+    w.append(1 - w[0] - w[1] - w[2])
+    return [base - 1, base, base + 1, base + 2], w
 
 
-def _random_rotate(batch_seed, batch):
-    """Rotates a batch (images, labels) by uniform angles in [0, 2 pi) drawn statelessly."""
-    images, labels = batch
-    seed = tf.stack([batch_seed, tf.constant(0x5EED, tf.int64)])
-    angles = tf.random.stateless_uniform(tf.shape(images)[:1], seed=seed, maxval=2 * math.pi)
-    return rotate(images, angles), labels
+def _make_transform(interpolation, cubic_a=-0.5):
+    """The compiled transform; cubic_a = -0.5 is Keys' (1981) cubic convolution, which reproduces
+    quadratics (Pillow's transforms use -1)."""
+    @tf.function(jit_compile=True)
+    def transform(images, angles, flips):
+        n, channels = images.shape[1], images.shape[3]
+        centre = (n - 1) / 2.0
+        rows, cols = np.meshgrid(np.arange(n) - centre, np.arange(n) - centre, indexing="ij")
+        cols = tf.constant(cols.reshape(1, -1), tf.float32)
+        rows = tf.constant(rows.reshape(1, -1), tf.float32)
+        cos, sin = tf.cos(angles)[:, None], tf.sin(angles)[:, None]
+        # Output pixel (row, col) samples the input at the inversely rotated position, and a
+        # reflected image samples column -col.
+        src_col = (cos * cols - sin * rows) * tf.where(flips, -1.0, 1.0)[:, None] + centre
+        src_row = sin * cols + cos * rows + centre
+
+        def reflect(i):  # ... c b a | a b c ... x y z | z y x ...: the edge pixel repeats
+            i = tf.math.floormod(i, 2 * n)
+            return tf.where(i >= n, 2 * n - 1 - i, i)
+
+        offset = tf.range(tf.shape(images)[0])[:, None] * (n * n)
+        pixels = tf.reshape(images, [-1, channels])
+        out = 0.0
+        row_taps, row_w = _taps(src_row, interpolation, cubic_a)
+        col_taps, col_w = _taps(src_col, interpolation, cubic_a)
+        for r, wr in zip(row_taps, row_w):
+            for c, wc in zip(col_taps, col_w):
+                value = tf.gather(pixels, reflect(r) * n + reflect(c) + offset)
+                out += value if wr is None else value * (wr * wc)[..., None]
+        return tf.reshape(out, tf.shape(images))
+    return transform
+
+
+_TRANSFORMS = {name: _make_transform(name) for name in INTERPOLATIONS}
+
+
+def augment(images, seed, augmentation: str) -> tf.Tensor:
+    """Returns the batch `images` (B, H, W, C) transformed by `augmentation` (one of
+    AUGMENTATIONS), drawn statelessly from `seed` (shape (2,) int)."""
+    if augmentation not in AUGMENTATIONS:
+        raise ValueError(f"augmentation {augmentation!r} is not one of {AUGMENTATIONS}")
+    if augmentation == "none":
+        return images
+    shape = tf.shape(images)[:1]
+    seeds = tf.random.experimental.stateless_split(seed, 2)
+    flips = tf.random.stateless_uniform(shape, seed=seeds[0]) < 0.5
+    if augmentation == "d4":
+        turns = tf.random.stateless_uniform(shape, seed=seeds[1], maxval=4, dtype=tf.int32)
+        return rotate(images, tf.cast(turns, tf.float32) * (math.pi / 2), "nearest", flips)
+    angles = tf.random.stateless_uniform(shape, seed=seeds[1], maxval=2 * math.pi)
+    if augmentation == "rotate":
+        flips = tf.zeros_like(flips)
+    return rotate(images, angles, ROTATE_INTERPOLATION, flips)
 
 
 def get_dataset(config_name: str, data_dir: str, split: str, batch_size: int, training: bool,
-                seed: int = 0, cache: bool = True) -> tf.data.Dataset:
+                seed: int = 0, cache: bool = True,
+                augmentation: str = DEFAULT_AUGMENTATION) -> tf.data.Dataset:
     """Returns a batched, prefetched tf.data.Dataset of (image (B,79,79,1) float32, label (B,) int64).
 
-    training=True: examples shuffled anew each epoch and every image randomly rotated each
-    epoch (both fixed by `seed`); training=False: file order, no rotation, deterministic.
+    training=True: examples shuffled anew each epoch and every image transformed by
+    `augmentation` each epoch (both fixed by `seed`); training=False: file order, untransformed,
+    deterministic.
     cache=True keeps the decoded split in memory after the first pass (about 25 kB an image,
     2 GB for a full 80,000-image training split): decoding TFDS records is the slowest step
     of the pipeline, and with the cache the shuffle can span the whole split.
@@ -143,6 +196,8 @@ def get_dataset(config_name: str, data_dir: str, split: str, batch_size: int, tr
     """
     if batch_size <= 0:
         raise DataError(f"batch_size must be positive, got {batch_size}")
+    if augmentation not in AUGMENTATIONS:
+        raise DataError(f"augmentation {augmentation!r} is not one of {', '.join(AUGMENTATIONS)}")
     ds = load_split(config_name, data_dir, split, shuffle_files=training, seed=seed)
     if cache:
         ds = ds.cache()
@@ -155,7 +210,13 @@ def get_dataset(config_name: str, data_dir: str, split: str, batch_size: int, tr
     # One int64 per batch, a different stream each epoch but the same streams for a given seed.
     batch_seeds = tf.data.Dataset.random(seed=seed, rerandomize_each_iteration=True)
     ds = tf.data.Dataset.zip(batch_seeds, ds)
-    ds = ds.map(_random_rotate, num_parallel_calls=tf.data.AUTOTUNE)
+
+    def transform(batch_seed, batch):
+        images, labels = batch
+        seed = tf.stack([batch_seed, tf.constant(0x5EED, tf.int64)])
+        return augment(images, seed, augmentation), labels
+
+    ds = ds.map(transform, num_parallel_calls=tf.data.AUTOTUNE)
     return ds.prefetch(tf.data.AUTOTUNE)
 
 

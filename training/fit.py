@@ -32,7 +32,7 @@ BACKUP_DIR = "backup"
 # Arguments that define a run: a folder holding a run with other values is refused. data_dir and
 # cpu_replicas may change between attempts (moved data, another machine).
 RUN_KEYS = ("config", "model", "epochs", "fine_tune_epochs", "patience", "batch_size", "seed",
-            "learning_rate", "fine_tune_learning_rate")
+            "learning_rate", "fine_tune_learning_rate", "augment")
 
 
 class UsageError(Exception):
@@ -71,6 +71,7 @@ def positive_float(text: str) -> float:
 
 def make_parser() -> argparse.ArgumentParser:
     """Returns the lens-fit argument parser."""
+    from training.data import AUGMENTATIONS, DEFAULT_AUGMENTATION
     p = argparse.ArgumentParser(
         prog="lens-fit", description=__doc__.split("\n\n")[0],
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
@@ -88,7 +89,10 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--batch_size", type=positive_int, default=64, help="batch size per replica")
     p.add_argument("--cpu_replicas", type=positive_int, default=None,
                    help="split the CPU into N logical devices and train on N replicas")
-    p.add_argument("--seed", type=int, default=0, help="seeds weights, shuffling and rotations")
+    p.add_argument("--augment", choices=AUGMENTATIONS, default=DEFAULT_AUGMENTATION,
+                   help="training augmentation: d4 (the 8 exact symmetries of the pixel grid, default), "
+                        "rotate (uniform angle, interpolated), d4_rotate (reflection and uniform angle), none")
+    p.add_argument("--seed", type=int, default=0, help="seeds weights, shuffling and augmentation")
     p.add_argument("--no_cache", action="store_true",
                    help="do not keep the decoded splits in memory (about 2 GB for a full "
                         "training split); slower epochs")
@@ -323,7 +327,7 @@ def train(args: argparse.Namespace, extra_callbacks=()) -> dict:
     # Plain tf.data datasets: Keras distributes them itself (and maps class_weight onto them).
     cache = not args.no_cache
     train_ds = data.get_dataset(args.config, args.data_dir, "train", global_batch, True, args.seed,
-                                cache=cache)
+                                cache=cache, augmentation=args.augment)
     val_ds = data.get_dataset(args.config, args.data_dir, "validation", global_batch, False,
                               cache=cache)
     samples = {}
@@ -333,7 +337,8 @@ def train(args: argparse.Namespace, extra_callbacks=()) -> dict:
         # those few (measured: 69 of 8,000).
         k = args.num_log_images
         pick = lambda split, training: next(iter(data.get_dataset(  # noqa: E731
-            args.config, args.data_dir, split, k, training, args.seed, cache=False)))[0].numpy()
+            args.config, args.data_dir, split, k, training, args.seed, cache=False,
+            augmentation=args.augment)))[0].numpy()
         samples = {"train_rotated": pick("train", True), "validation": pick("validation", False)}
 
     with strategy.scope():
