@@ -73,6 +73,30 @@ def test_summarize_keeps_macro_only_apart_and_bins_delta_chi2():
     assert s["roc_auc"] == pytest.approx((4 + 4 + 4 + 3 + 1.5) / 20)
 
 
+def test_tpr_at_fpr_and_auc_per_bin_on_hand_made_scores():
+    # 20 macro-only scores 0.00 .. 0.95: at FPR 10% exactly two (0.90, 0.95) may lie above.
+    neg = np.arange(20) / 20
+    assert evaluate.threshold_at_fpr(neg, 0.1) == 0.85
+    assert np.mean(neg > evaluate.threshold_at_fpr(neg, 0.05)) == 0.05
+    assert evaluate.threshold_at_fpr(neg, 0.01) == 0.95  # 0.2 allowed: none above
+    pos_low = np.array([0.1, 0.5, 0.86, 0.99])  # in (1-5)e8
+    pos_high = np.array([0.9, 0.97, 0.98, 0.99, 0.999])  # in (5-10)e10
+    p = np.concatenate([neg, pos_low, pos_high])
+    labels = np.r_[np.zeros(20), np.ones(9)].astype(int)
+    m_high = np.r_[np.zeros(20), np.full(4, 2e8), np.full(5, 7e10)]
+    s = evaluate.summarize(p, labels, m_high, m_high)
+    assert s["fpr_thresholds"] == {"0.01": 0.95, "0.05": 0.9, "0.1": 0.85}
+    low, high = s["substructure_bins"][0], s["substructure_bins"][-1]
+    assert low["tpr_at_fpr"] == {"0.01": 0.25, "0.05": 0.25, "0.1": 0.5}
+    assert high["tpr_at_fpr"] == {"0.01": 0.8, "0.05": 0.8, "0.1": 1.0}
+    assert s["substructure_bins"][2]["tpr_at_fpr"] == {"0.01": None, "0.05": None, "0.1": None}
+    aucs = s["roc_auc_by_bin"]
+    # (1-5)e8: 0.1 beats 2 negatives (and ties 1), 0.5 beats 10 (ties 1), 0.86 beats 18, 0.99 all 20.
+    assert aucs[0]["n"] == 4 and aucs[0]["roc_auc"] == pytest.approx((2.5 + 10.5 + 18 + 20) / 80)
+    assert aucs[-1]["roc_auc"] == pytest.approx((18.5 + 20 * 4) / 100)
+    assert math.isnan(aucs[2]["roc_auc"]) and aucs[2]["n"] == 0
+
+
 # ---------------------------------------------------------------- a real run
 
 @pytest.fixture(scope="module")

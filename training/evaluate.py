@@ -36,6 +36,8 @@ from training.fit import positive_int
 MASS_EDGES = (1e8, 5e8, 1e9, 5e9, 1e10, 5e10, 1e11)  # M_sun, the paper's Fig. 4 bins
 DELTA_CHI2_EDGES = (0.0, 1.0, 4.0, 9.0, 25.0, 100.0, 400.0, math.inf)
 THRESHOLD = 0.5  # on p_substructure, as the paper (argmax of the softmax)
+FPRS = (0.01, 0.05, 0.1)  # false-positive rates on macro-only images for tpr_at_fpr
+PLOT_FPR = 0.1
 Z_95 = 1.959963984540054  # two-sided 95% normal quantile
 METRICS_FILE = "metrics.json"
 ACCURACY_PLOT = "accuracy.png"
@@ -109,13 +111,53 @@ def roc_auc(p, labels) -> float:
     return float((ranks[y == 1].sum() - n_pos * (n_pos + 1) / 2) / (n_pos * n_neg))
 
 
+def threshold_at_fpr(p_negative, fpr: float) -> float:
+    """The least threshold t at which at most a fraction `fpr` of `p_negative` lies above t
+    (decisions are p > t, as `predicted_labels`); NaN if there are no negatives."""
+    p = np.sort(np.asarray(p_negative, dtype=np.float64))[::-1]
+    if not len(p):
+        return math.nan
+    allowed = int(math.floor(fpr * len(p) + 1e-9))
+    return float(p[allowed]) if allowed < len(p) else -math.inf
+
+
+def tpr_at_fpr(p, labels, values, edges, fprs=FPRS) -> tuple[dict, list[dict]]:
+    """True-positive rates per bin of `values` at the thresholds where the negatives (label 0)
+    reach each false-positive rate in `fprs`, and the ROC AUC of the negatives against each bin.
+
+    Returns ({str(fpr): threshold}, [{low, high, n, tpr_at_fpr {str(fpr): rate or None},
+    roc_auc}]), bins as in `binned_accuracy`.
+    """
+    p = np.asarray(p, dtype=np.float64)
+    labels = np.asarray(labels, dtype=np.int64)
+    values = np.asarray(values, dtype=np.float64)
+    neg = p[labels == 0]
+    thresholds = {f"{f:g}": threshold_at_fpr(neg, f) for f in fprs}
+    edges = [float(e) for e in edges]
+    bins = []
+    for i, (low, high) in enumerate(zip(edges[:-1], edges[1:])):
+        last = i == len(edges) - 2
+        inside = (labels == 1) & (values >= low) & ((values <= high) if last else (values < high))
+        pos = p[inside]
+        rates = {k: float(np.mean(pos > t)) if len(pos) and not math.isnan(t) else None
+                 for k, t in thresholds.items()}
+        scores = np.concatenate([neg, pos])
+        truth = np.concatenate([np.zeros(len(neg), np.int64), np.ones(len(pos), np.int64)])
+        bins.append({"low": low, "high": high, "n": int(len(pos)), "tpr_at_fpr": rates,
+                     "roc_auc": roc_auc(scores, truth)})
+    return thresholds, bins
+
+
 def summarize(p, labels, m_high, delta_chi2, threshold: float = THRESHOLD) -> dict:
     """The sensitivity numbers of one evaluation, from p_substructure and truth per example.
 
     Returns {"threshold", "n", "accuracy", "roc_auc", "macro_only": {accuracy, n, k, ci},
-    "substructure_bins": [{m_low, m_high, accuracy, n, k, ci}], "substructure_outside_bins",
-    "delta_chi2_bins": [{low, high, accuracy, n, k, ci}]}. Bins hold substructure images only;
-    macro-only images have m_high = delta_chi2 = 0 and are reported apart.
+    "substructure_bins": [{m_low, m_high, accuracy, n, k, ci, tpr_at_fpr}],
+    "substructure_outside_bins", "fpr_thresholds" {fpr: threshold}, "roc_auc_by_bin" [{m_low,
+    m_high, n, roc_auc}], "delta_chi2_bins": [{low, high, accuracy, n, k, ci, tpr_at_fpr}]}.
+    Bins hold substructure images only; macro-only images have m_high = delta_chi2 = 0 and are
+    reported apart. tpr_at_fpr {"0.01", "0.05", "0.1"}: the fraction of the bin above the
+    threshold at which that fraction of macro-only images is called substructure.
     """
     p = np.asarray(p, dtype=np.float64)
     labels = np.asarray(labels, dtype=np.int64)
@@ -126,6 +168,11 @@ def summarize(p, labels, m_high, delta_chi2, threshold: float = THRESHOLD) -> di
     mass_bins = binned_accuracy(p[sub], labels[sub], m_high[sub], MASS_EDGES, threshold,
                                 ("m_low", "m_high"))
     k_macro, n_macro = int(correct[macro].sum()), int(macro.sum())
+    thresholds, mass_rates = tpr_at_fpr(p, labels, m_high, MASS_EDGES)
+    _, chi2_rates = tpr_at_fpr(p, labels, delta_chi2, DELTA_CHI2_EDGES)
+    chi2_bins = binned_accuracy(p[sub], labels[sub], delta_chi2[sub], DELTA_CHI2_EDGES, threshold)
+    for b, r in zip(mass_bins + chi2_bins, mass_rates + chi2_rates):
+        b["tpr_at_fpr"] = r["tpr_at_fpr"]
     return {
         "threshold": float(threshold),
         "n": int(len(labels)),
@@ -136,8 +183,10 @@ def summarize(p, labels, m_high, delta_chi2, threshold: float = THRESHOLD) -> di
                        "ci": list(wilson_interval(k_macro, n_macro)) if n_macro else None},
         "substructure_bins": mass_bins,
         "substructure_outside_bins": int(sub.sum()) - sum(b["n"] for b in mass_bins),
-        "delta_chi2_bins": binned_accuracy(p[sub], labels[sub], delta_chi2[sub],
-                                           DELTA_CHI2_EDGES, threshold),
+        "fpr_thresholds": thresholds,
+        "roc_auc_by_bin": [{"m_low": r["low"], "m_high": r["high"], "n": r["n"], "roc_auc": r["roc_auc"]}
+                           for r in mass_rates],
+        "delta_chi2_bins": chi2_bins,
     }
 
 
@@ -287,46 +336,65 @@ def _percent(entry: dict):
     return acc, (max(0.0, acc - 100 * lo), max(0.0, 100 * hi - acc))
 
 
+def _tpr_percent(entry: dict, fpr: float = PLOT_FPR):
+    """(true-positive rate %, [lower, upper error] %) of a bin at `fpr`, with the 95% Wilson
+    interval of its count; NaNs when the bin is empty or the metrics predate tpr_at_fpr."""
+    rate = (entry.get("tpr_at_fpr") or {}).get(f"{fpr:g}")
+    if not entry.get("n") or rate is None:
+        return math.nan, (math.nan, math.nan)
+    lo, hi = wilson_interval(round(rate * entry["n"]), entry["n"])
+    return 100 * rate, (max(0.0, 100 * (rate - lo)), max(0.0, 100 * (hi - rate)))
+
+
 def plot_sensitivity(metrics_list: list[dict], labels: list[str], path) -> None:
     """Draw the paper's Fig. 4 for one or several evaluations into PNG `path`.
 
-    Left panel: macro-only accuracy, then accuracy per m_high bin; right panel: the same per
-    delta_chi2 bin. 95% Wilson intervals as error bars; several runs side by side.
+    Panels: macro-only accuracy, then accuracy per m_high bin; the same per delta_chi2 bin; the
+    true-positive rate per m_high bin at a false-positive rate of PLOT_FPR on macro-only images.
+    95% Wilson intervals as error bars; several runs side by side.
     """
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     first = metrics_list[0]
+    mass_ticks = [_mass_label(b["m_low"], b["m_high"]) for b in first["substructure_bins"]]
+    mass_label = r"$m_{\rm high}$ [M$_\odot$]"
     panels = [
-        ("substructure_bins", [_mass_label(b["m_low"], b["m_high"]) for b in first["substructure_bins"]],
-         r"$m_{\rm high}$ [M$_\odot$]"),
-        ("delta_chi2_bins", [_chi2_label(b["low"], b["high"]) for b in first["delta_chi2_bins"]],
-         r"ideal-observer $\Delta\chi^2$"),
+        ("substructure_bins", _percent, mass_ticks, mass_label, "accuracy [%] at threshold "
+         f"{first['threshold']:g}"),
+        ("delta_chi2_bins", _percent, [_chi2_label(b["low"], b["high"]) for b in first["delta_chi2_bins"]],
+         r"ideal-observer $\Delta\chi^2$", "accuracy [%]"),
+        ("substructure_bins", _tpr_percent, mass_ticks, mass_label,
+         f"true-positive rate [%] at {100 * PLOT_FPR:g}% false positives"),
     ]
-    fig, axes = plt.subplots(1, 2, figsize=(13, 4.8), sharey=True)
+    fig, axes = plt.subplots(1, 3, figsize=(19, 4.8))
     width = 0.6 / max(1, len(metrics_list))
-    for ax, (key, ticks, xlabel) in zip(axes, panels):
+    for ax, (key, value, ticks, xlabel, ylabel) in zip(axes, panels):
+        macro = value is _percent  # macro-only accuracy beside the bins; its FPR is fixed on the right
         for j, (metrics, label) in enumerate(zip(metrics_list, labels)):
             shift = (j - (len(metrics_list) - 1) / 2) * width
-            entries = [metrics["macro_only"]] + metrics[key]
-            acc, err = zip(*(_percent(e) for e in entries))
-            x = np.arange(len(entries)) + shift
-            line = ax.errorbar(x[1:], acc[1:], yerr=np.array(err[1:]).T, marker="o", capsize=3,
-                               label=label)
-            ax.errorbar(x[:1], acc[:1], yerr=np.array(err[:1]).T, marker="s", capsize=3,
-                        color=line[0].get_color(), linestyle="none")
+            entries = ([metrics["macro_only"]] if macro else []) + metrics[key]
+            acc, err = zip(*(value(e) for e in entries))
+            x = np.arange(len(entries)) + shift + (0 if macro else 1)
+            first_bin = 1 if macro else 0
+            line = ax.errorbar(x[first_bin:], acc[first_bin:], yerr=np.array(err[first_bin:]).T,
+                               marker="o", capsize=3, label=label)
+            if macro:
+                ax.errorbar(x[:1], acc[:1], yerr=np.array(err[:1]).T, marker="s", capsize=3,
+                            color=line[0].get_color(), linestyle="none")
         ax.axvline(0.5, color="0.6", linewidth=0.8)
         for level in (50, 75):
             ax.axhline(level, color="0.8", linestyle="--", linewidth=0.8, zorder=0)
         ax.set_xticks(np.arange(len(ticks) + 1), ["macro-only"] + ticks, rotation=30)
         ax.set_xlabel(xlabel)
+        ax.set_ylabel(ylabel)
         ax.set_ylim(0, 102)
         ax.grid(axis="y", alpha=0.3)
-    axes[0].set_ylabel("accuracy [%] (95% Wilson intervals)")
+    axes[0].set_ylabel(axes[0].get_ylabel() + " (95% Wilson intervals)")
     axes[0].legend(loc="lower right", fontsize="small")
     split = first.get("split", "")
-    fig.suptitle(f"Classification accuracy, {split} split, threshold {first['threshold']:g}")
+    fig.suptitle(f"Classification, {split} split")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
