@@ -267,7 +267,8 @@ class Interrupt(keras.callbacks.Callback):
 
 def test_resume_after_interruption_logs_each_epoch_once(data_dir, tmp_path, capsys):
     out = tmp_path / "run"
-    argv = fit_argv(data_dir, out, "--epochs", "2", "--fine_tune_epochs", "1")
+    argv = fit_argv(data_dir, out, "--epochs", "2", "--fine_tune_epochs", "1", "--augment", "rotate",
+                    "--train_examples", "5")
     with pytest.raises(KeyboardInterrupt):
         fit.train(fit.make_parser().parse_args(argv), extra_callbacks=[Interrupt(2)])
     assert [int(r["epoch"]) for r in read_rows(out / "metrics.csv")] == [0, 1]
@@ -279,7 +280,11 @@ def test_resume_after_interruption_logs_each_epoch_once(data_dir, tmp_path, caps
         f.write("2,0.5,0.0001,9.9,0.5,9.9\n")
 
     assert fit.main(argv) == 0
-    assert "resuming at epoch 2 of 3" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "resuming at epoch 2 of 3" in printed
+    # The class weights count the 5 training examples used, not the whole split.
+    _, labels = raw_split(data_dir, "train")
+    assert f"class weights: {data.weights_from_counts(np.bincount(labels[:5], minlength=2))}" in printed
     rows = read_rows(out / "metrics.csv")
     assert [int(r["epoch"]) for r in rows] == [0, 1, 2]
     assert rows[:2] == first  # the finished epochs were not redone

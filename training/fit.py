@@ -32,7 +32,7 @@ BACKUP_DIR = "backup"
 # Arguments that define a run: a folder holding a run with other values is refused. data_dir and
 # cpu_replicas may change between attempts (moved data, another machine).
 RUN_KEYS = ("config", "model", "epochs", "fine_tune_epochs", "patience", "batch_size", "seed",
-            "learning_rate", "fine_tune_learning_rate", "augment")
+            "learning_rate", "fine_tune_learning_rate", "augment", "train_examples")
 
 
 class UsageError(Exception):
@@ -92,6 +92,8 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--augment", choices=AUGMENTATIONS, default=DEFAULT_AUGMENTATION,
                    help="training augmentation: d4 (the 8 exact symmetries of the pixel grid, default), "
                         "rotate (uniform angle, interpolated), d4_rotate (reflection and uniform angle), none")
+    p.add_argument("--train_examples", type=positive_int, default=None,
+                   help="train on the first N examples of the training split (default: all)")
     p.add_argument("--seed", type=int, default=0, help="seeds weights, shuffling and augmentation")
     p.add_argument("--no_cache", action="store_true",
                    help="do not keep the decoded splits in memory (about 2 GB for a full "
@@ -322,11 +324,12 @@ def train(args: argparse.Namespace, extra_callbacks=()) -> dict:
 
     keras.utils.set_random_seed(args.seed)
     global_batch = args.batch_size * replicas
-    weights = data.class_weights(args.config, args.data_dir, "train")
+    train_split = f"train[:{args.train_examples}]" if args.train_examples else "train"
+    weights = data.class_weights(args.config, args.data_dir, train_split)
     print(f"global batch: {global_batch}; class weights: {weights}", flush=True)
     # Plain tf.data datasets: Keras distributes them itself (and maps class_weight onto them).
     cache = not args.no_cache
-    train_ds = data.get_dataset(args.config, args.data_dir, "train", global_batch, True, args.seed,
+    train_ds = data.get_dataset(args.config, args.data_dir, train_split, global_batch, True, args.seed,
                                 cache=cache, augmentation=args.augment)
     val_ds = data.get_dataset(args.config, args.data_dir, "validation", global_batch, False,
                               cache=cache)
