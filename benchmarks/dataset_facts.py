@@ -1,7 +1,7 @@
 """Measured facts for the dataset card: per population, the subhalo statistics, the arc
 signal-to-noise, the constraint rejections and the generation time per image.
 
-    python benchmarks/dataset_facts.py [--n 200] [--fsub_n 60]
+    python benchmarks/dataset_facts.py [--n 200] [--fsub_n 60] [--configs single_p01 ...]
 
 Examples are made exactly as the builder makes them (`lens_tfds.generate_example`, train split).
 """
@@ -17,6 +17,9 @@ import threadpoolctl
 import lens_tfds
 from lens_tfds import noise, population
 from lens_tfds.config import CONFIGS
+
+
+DEFAULT_CONFIGS = ("single_p01", "nsub_p01", "fsub_p01", "anywhere_p01", "nsub_p01_dim")
 
 
 def percentiles(values, q=(16, 50, 84)):
@@ -48,7 +51,7 @@ def report(result: dict) -> str:
     cfg, rows = result["config"], result["rows"]
     sub = [r for r in rows if r["label"]]
     mac = [r for r in rows if not r["label"]]
-    lines = [f"### {cfg.population} ({cfg.name}, {len(rows)} examples: {len(mac)} macro-only, {len(sub)} substructure)"]
+    lines = [f"### {cfg.population}, amp {cfg.source_amp:g} per {cfg.source_amp_unit} ({cfg.name}, {len(rows)} examples: {len(mac)} macro-only, {len(sub)} substructure)"]
     lines.append(f"- n_sub (16/50/84%): {percentiles([r['n_sub'] for r in sub])}; range {min(r['n_sub'] for r in sub)}"
                  f" - {max(r['n_sub'] for r in sub)}")
     lines.append(f"- f_sub (16/50/84%): {percentiles([r['f_sub'] for r in sub])}")
@@ -78,13 +81,15 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--n", type=int, default=200, help="examples per population (single, nsub, anywhere)")
     parser.add_argument("--fsub_n", type=int, default=60, help="examples of the fsub population")
+    parser.add_argument("--configs", nargs="+", default=list(DEFAULT_CONFIGS), choices=list(CONFIGS),
+                        help="configs to report")
     args = parser.parse_args(argv)
     threadpoolctl.threadpool_limits(limits=1, user_api="blas")  # as the build processes run
 
     print(f"machine: {platform.processor() or platform.machine()}, {platform.python_version()}")
     print(f"M_host = {population.host_mass(CONFIGS['single_p01']):.4g} M_sun\n")
     lens_tfds.generate_example("single_p01", "train", 1)  # compile the numba kernel first
-    for name in ("single_p01", "nsub_p01", "fsub_p01", "anywhere_p01"):
+    for name in args.configs:
         print(report(facts(name, args.fsub_n if name.startswith("fsub") else args.n)), flush=True)
         print()
 
