@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The main job on a small scale: build a small nsub_p01, draw the paper's figures, fit the
-# paper's CNN for a few epochs, evaluate it per mass bin, and plot. About ten minutes on 2 cores.
+# paper's CNN for a few epochs, evaluate it per mass bin, evaluate the shipped full-size network
+# on the same test split, and draw both on one figure. About ten minutes on 2 cores.
 #   bash scripts/main_job.sh [WORK_DIR] [EXAMPLES_PER_SPLIT] [EPOCHS]
 set -euo pipefail
 work=${1:-lens_demo}
@@ -20,4 +21,9 @@ lens-fit --config nsub_p01 --data_dir "$work/data" --model paper_cnn --out "$wor
   --epochs "$epochs" --fine_tune_epochs 1
 echo "== evaluating on the test split into $work/eval"
 lens-evaluate --config nsub_p01 --data_dir "$work/data" --model_dir "$work/run" --split test --out "$work/eval"
-echo "== done: figures in $work/figures, TensorBoard logs in $work/run/logs, metrics in $work/eval"
+echo "== evaluating the shipped nsub_p01 network on the same test split into $work/eval_shipped"
+lens-evaluate --config nsub_p01 --data_dir "$work/data" --split test --out "$work/eval_shipped"
+lens-evaluate --compare "$work/eval/metrics.json" "$work/eval_shipped/metrics.json" \
+  --labels "this run ($epochs epochs, $n images)" "shipped (full size)" --out "$work/figures/compare.png"
+echo "== done: figures in $work/figures (compare.png: this run beside the shipped network),"
+echo "   TensorBoard logs in $work/run/logs, metrics in $work/eval and $work/eval_shipped"
