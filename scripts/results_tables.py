@@ -31,10 +31,15 @@ def tables(metrics: dict) -> str:
     if cal:
         lines.append(f"Temperature fitted on validation: T = {cal['temperature']:.3f}; expected calibration "
                      f"error on test {cal['ece_raw']:.4f} raw, {cal['ece_calibrated']:.4f} calibrated.")
-    lines += ["", "| m_high bin (M_sun) | n | accuracy % | 95% interval |", "|---|---|---|---|"]
-    for b in metrics["substructure_bins"]:
+    lines += ["", "| m_high bin (M_sun) | n | accuracy % | 95% interval | TPR % at FPR 1 / 5 / 10% | "
+              "AUC against macro-only |", "|---|---|---|---|---|---|"]
+    aucs = metrics.get("roc_auc_by_bin") or [{}] * len(metrics["substructure_bins"])
+    for b, a in zip(metrics["substructure_bins"], aucs):
+        tpr = b.get("tpr_at_fpr") or {}
+        rates = " / ".join(_pct(tpr.get(k)) for k in ("0.01", "0.05", "0.1"))
+        auc = "-" if a.get("roc_auc") is None else f"{a['roc_auc']:.3f}"
         lines.append(f"| {b['m_low']:.0e} - {b['m_high']:.0e} | {b['n']} | {_pct(b['accuracy'])} | "
-                     f"{_interval(b['ci'])} |")
+                     f"{_interval(b['ci'])} | {rates} | {auc} |")
     lines += ["", "| ideal-observer delta_chi2 bin | n | accuracy % | 95% interval |", "|---|---|---|---|"]
     for b in metrics["delta_chi2_bins"]:
         hi = b["high"] if isinstance(b["high"], str) else f"{b['high']:g}"  # JSON has no inf: "inf"
