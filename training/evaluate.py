@@ -383,10 +383,13 @@ def plot_sensitivity(metrics_list: list[dict], labels: list[str], path) -> None:
             if macro:
                 ax.errorbar(x[:1], acc[:1], yerr=np.array(err[:1]).T, marker="s", capsize=3,
                             color=line[0].get_color(), linestyle="none")
-        ax.axvline(0.5, color="0.6", linewidth=0.8)
         for level in (50, 75):
             ax.axhline(level, color="0.8", linestyle="--", linewidth=0.8, zorder=0)
-        ax.set_xticks(np.arange(len(ticks) + 1), ["macro-only"] + ticks, rotation=30)
+        if macro:
+            ax.axvline(0.5, color="0.6", linewidth=0.8)
+            ax.set_xticks(np.arange(len(ticks) + 1), ["macro-only"] + ticks, rotation=30)
+        else:
+            ax.set_xticks(np.arange(1, len(ticks) + 1), ticks, rotation=30)
         ax.set_xlabel(xlabel)
         ax.set_ylabel(ylabel)
         ax.set_ylim(0, 102)
