@@ -8,7 +8,11 @@ beside the RMS of the subhalos' own signal (substructure image minus its macro-o
 printed: the variance that the interpolation leaves to white noise, and to the example's real noise
 (observed minus noiseless) on the arcs, as a fraction of the variance expected there.
 
-    python benchmarks/rotation.py --config nsub_p01 --n 20
+    python benchmarks/rotation.py --config nsub_p01 --n 20 [--model_dir RUN --data_dir DIR]
+
+With --model_dir and --data_dir, also the ROC AUC of that network on the built validation split
+as stored, and with every image transformed by each interpolation at uniform angles (and by d4):
+what resampling does to what a trained network sees.
 """
 from __future__ import annotations
 
@@ -59,11 +63,34 @@ def sky_sense(config, example) -> float:
     return 1.0 if errs[0] < errs[1] else -1.0
 
 
+def network_auc(model_dir: str, config: str, data_dir: str, seed: int) -> None:
+    """Prints the network's validation AUC on the images as stored and transformed."""
+    import tensorflow as tf
+    from training import evaluate, runs
+
+    model = runs.load_model(runs.resolve_run(model_dir)[0])
+    ds = data.get_dataset(config, data_dir, "validation", 256, training=False, cache=False)
+    images, labels = zip(*((x.numpy(), y.numpy()) for x, y in ds))
+    images, labels = np.concatenate(images), np.concatenate(labels)
+    rng = np.random.default_rng(seed)
+    angles = rng.uniform(0, 2 * math.pi, len(images)).astype(np.float32)
+    ways = {"as stored": lambda x, a: x,
+            "d4": lambda x, a: data.augment(tf.constant(x), tf.constant([seed, 1], tf.int64), "d4")}
+    ways.update({f"{k}, uniform angle": (lambda k: lambda x, a: data.rotate(x, a, k))(k) for k in data.INTERPOLATIONS})
+    print(f"\nROC AUC of {model_dir} on the {config} validation split ({len(images)} images):")
+    for name, way in ways.items():
+        p = np.concatenate([model.predict_on_batch(np.asarray(way(images[i:i + 256], angles[i:i + 256])))[:, 1]
+                            for i in range(0, len(images), 256)])
+        print(f"  {name:26s} {evaluate.roc_auc(p, labels):.3f}")
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--config", default="nsub_p01")
     p.add_argument("--n", type=int, default=20, help="substructure examples (one angle each)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--model_dir", default=None, help="a trained run (or shipped network) to test on rotated images")
+    p.add_argument("--data_dir", default=None, help="TFDS folder holding the built config, with --model_dir")
     args = p.parse_args()
     config = get_config(args.config)
     rng = np.random.default_rng(args.seed)
@@ -105,6 +132,8 @@ def main():
     sig, sig_arcs = np.array(signal), np.array(signal_arcs)
     print(f"{'subhalo signal':14s} {sig.mean():7.2f} [{sig.max():5.2f}] {sig_arcs.mean():7.2f} [{sig_arcs.max():5.2f}]"
           f"   (substructure image minus macro-only twin, median {np.median(sig):.2f} over the image)")
+    if args.model_dir and args.data_dir:
+        network_auc(args.model_dir, args.config, args.data_dir, args.seed)
 
 
 if __name__ == "__main__":
