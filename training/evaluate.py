@@ -74,6 +74,15 @@ def predicted_labels(p_substructure, threshold: float = THRESHOLD) -> np.ndarray
     return (np.asarray(p_substructure) > threshold).astype(np.int64)
 
 
+def _bin_masks(values, edges):
+    """(low, high, mask) for each bin of `edges` over `values`: [low, high), the last closed."""
+    values = np.asarray(values, dtype=np.float64)
+    edges = [float(e) for e in edges]
+    for i, (low, high) in enumerate(zip(edges[:-1], edges[1:])):
+        last = i == len(edges) - 2
+        yield low, high, (values >= low) & ((values <= high) if last else (values < high))
+
+
 def binned_accuracy(p, labels, values, edges, threshold: float = THRESHOLD,
                     edge_keys: tuple[str, str] = ("low", "high")) -> list[dict]:
     """Accuracy of thresholded `p` against `labels`, in bins of `values` with bin `edges`.
@@ -83,13 +92,9 @@ def binned_accuracy(p, labels, values, edges, threshold: float = THRESHOLD,
     `k` (correct ones), `accuracy` (k / n, None if n == 0) and `ci` ([low, high] 95% Wilson
     interval, None if n == 0).
     """
-    values = np.asarray(values, dtype=np.float64)
     correct = predicted_labels(p, threshold) == np.asarray(labels, dtype=np.int64)
-    edges = [float(e) for e in edges]
     bins = []
-    for i, (low, high) in enumerate(zip(edges[:-1], edges[1:])):
-        last = i == len(edges) - 2
-        inside = (values >= low) & ((values <= high) if last else (values < high))
+    for low, high, inside in _bin_masks(values, edges):
         n, k = int(inside.sum()), int(correct[inside].sum())
         bins.append({edge_keys[0]: low, edge_keys[1]: high, "n": n, "k": k,
                      "accuracy": k / n if n else None,
@@ -130,15 +135,11 @@ def tpr_at_fpr(p, labels, values, edges, fprs=FPRS) -> tuple[dict, list[dict]]:
     """
     p = np.asarray(p, dtype=np.float64)
     labels = np.asarray(labels, dtype=np.int64)
-    values = np.asarray(values, dtype=np.float64)
     neg = p[labels == 0]
     thresholds = {f"{f:g}": threshold_at_fpr(neg, f) for f in fprs}
-    edges = [float(e) for e in edges]
     bins = []
-    for i, (low, high) in enumerate(zip(edges[:-1], edges[1:])):
-        last = i == len(edges) - 2
-        inside = (labels == 1) & (values >= low) & ((values <= high) if last else (values < high))
-        pos = p[inside]
+    for low, high, inside in _bin_masks(values, edges):
+        pos = p[inside & (labels == 1)]
         rates = {k: float(np.mean(pos > t)) if len(pos) and not math.isnan(t) else None
                  for k, t in thresholds.items()}
         scores = np.concatenate([neg, pos])
