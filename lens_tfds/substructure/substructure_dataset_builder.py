@@ -45,37 +45,21 @@ class Builder(tfds.core.GeneratorBasedBuilder):
     """Simulated strong-lens images, macro-only (label 0) and with subhalos (label 1)."""
 
     VERSION = tfds.core.Version("2.0.0")
+    # One or two lines per version; the dataset card's "Versions" gives each in full.
     RELEASE_NOTES = {
         "1.0.0": "First release: the 12 variants of Diaz Rivero & Dvorkin (2019).",
-        "1.1.0": "Faster renderer: supersampling 2 -> 4 -> 8 refined per pixel by an error estimate, "
-                 "subhalos below 1e8 M_sun through an interpolated field; images change by < 0.02 of "
-                 "the 1%-noise sigma (RMS). Einstein-radius check in a one-pixel bracket.",
-        "1.2.0": "Compiled ray tracing (SIE, sheet and NFW in one pass, numpy SIMD Sersic); one ray per "
-                 "pixel first, refined to 2 -> 4 -> 8 where the midpoint-rule error estimate asks; the "
-                 "light-subhalo field on nodes every 2 pixels; the macro-only Einstein radius in closed "
-                 "form. Images change by about 0.03 of the 1%-noise sigma (RMS), still 0.03 from the "
-                 "converged render.",
-        "1.3.0": "Refined rays take the smooth deflection (SIE, sheet, light subhalos) from a cubic "
-                 "Taylor model on the 5 x 5 pixel centres, beyond 8 pixels of the SIE centre; the "
-                 "light-subhalo field (below 1e8 M_sun) on nodes every 4 pixels over the whole field "
-                 "of view, which the sheet and the effective Einstein radius now also use; NFW "
-                 "scale radii by lenstronomy's M^(1/3) scaling; the NFW deflection well conditioned "
-                 "at r = Rs. Still about 0.03 of the 1%-noise sigma (RMS) from the converged render.",
-        "1.4.0": "The image is stored as raw float32 bytes (it decodes to the same (79, 79, 1) float32 "
-                 "tensor). NFW sums from a table of G(u) (within 2e-7 of lenstronomy). Refinement "
-                 "tolerances in units of the arcs' mean signal (0.15, 0.15 and 1.2 of the 1%-noise "
-                 "sigma per step), and from 4 x 4 rays on also the midpoint-rule estimate of each "
-                 "pixel's own rays: about 27% fewer refined rays at the same error (0.03 of the "
-                 "1%-noise sigma). The effective Einstein radius in three passes (within 1e-8 arcsec "
-                 "of brentq's root).",
-        "1.5.0": "Refinement tolerances 0.2, 0.2 and 4.8 of the 1%-noise sigma per step, and the "
-                 "midpoint-rule estimate of each pixel's own rays from 2 x 2 rays on (1.2 sigma): 38% "
-                 "fewer refined rays, 0.05 of the 1%-noise sigma (RMS) from the converged render on "
-                 "average and at most 0.11 over 160 examples (1.4.0: 0.03 and 0.3). The light-subhalo "
-                 "field on nodes every 5 pixels; fsub batches sized by the mass function's closed-form "
-                 "mean. Macro models, sources and subhalo catalogs differ from 1.4.0's.",
-        "2.0.0": "Source clumps at amp 1 per pixel, the paper's unit (249.64 counts/s/arcsec^2, 250 times "
-                 "brighter); the extra config nsub_p01_dim keeps 1.5.0's brightness.",
+        "1.1.0": "Adaptive supersampling (2 -> 4 -> 8 rays per pixel side where an error estimate asks); "
+                 "subhalos below 1e8 M_sun through an interpolated field.",
+        "1.2.0": "Compiled ray tracing; one ray per pixel first, refined where the midpoint-rule error "
+                 "estimate asks; the macro-only Einstein radius in closed form.",
+        "1.3.0": "Refined rays take the smooth deflection from a cubic Taylor model; one light-subhalo "
+                 "field for the rays, the sheet and the effective Einstein radius.",
+        "1.4.0": "The image stored as raw float32 bytes; NFW sums from a table of G(u); refinement "
+                 "tolerances in units of the arcs' mean signal.",
+        "1.5.0": "Looser refinement tolerances (38% fewer refined rays); the light-subhalo field on nodes "
+                 "every 5 pixels. Macro models, sources and subhalo catalogs differ from 1.4.0's.",
+        "2.0.0": "Source clumps at amp 1 per pixel, the paper's unit (250 times brighter); the extra "
+                 "config nsub_p01_dim keeps 1.5.0's brightness.",
     }
     BUILDER_CONFIGS = [
         SubstructureConfig(name=v.name, variant=v, description=(
@@ -88,8 +72,8 @@ class Builder(tfds.core.GeneratorBasedBuilder):
         n = self.builder_config.variant.num_pixels
         return self.dataset_info_from_configs(
             features=tfds.features.FeaturesDict({
-                # As raw bytes: a float list costs 2.4 ms of proto building per image, more
-                # than a third of making one (measured); it decodes to the same float32 tensor.
+                # As raw bytes, which build faster than a float list (docs/BENCHMARKS.md); it
+                # decodes to the same float32 tensor.
                 "image": tfds.features.Tensor(shape=(n, n, 1), dtype=np.float32,
                                               encoding=tfds.features.Encoding.BYTES),
                 "label": tfds.features.ClassLabel(names=["macro_only", "substructure"]),
