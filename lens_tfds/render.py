@@ -39,24 +39,18 @@ PSF_TRUNCATION = 5.0  # in PSF sigmas, lenstronomy's default
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class Numerics:
-    """Settings of the fast renderer.
+    """Settings of the fast renderer (the dataset card, "Numerics", gives the reasons).
 
-    levels: supersampling factors, the first 1. Every pixel is sampled at its centre; a pixel
-        moves up from levels[k] to levels[k + 1] while its mean changes by more than
-        tolerance[k] x the reference signal: the mean over the arc pixels (`noise.arc_pixels`)
-        of the first-level image, whose 1% is the 1%-noise sigma, so 2e-3 is 0.2 of that
-        sigma. From the first level to the second an estimate stands in for that change: the
-        midpoint rule's error (Laplacian / 24). The PSF acts on the grid of the last level.
-    tolerance: one per step up. The last step, to 8 x 8 rays, costs most and is looser.
-    subgrid_tolerance: a refined pixel below the last level also moves up while the midpoint-rule
-        error estimated from its own rays exceeds this: a Sersic cusp inside a pixel can keep two
-        means close while both are well off (60 sigma in one pixel, seen with 2 x 2 rays).
-    exact_radius: the rays of refined pixels take the smooth deflection (SIE, sheet, light
-        field) from its cubic Taylor model on the 5 x 5 pixel centres around them, except within
-        this many pixels of the SIE centre, where it is not smooth and is evaluated per ray.
-    light_mass: subhalos below this mass (M_sun), except the most massive, deflect through a
-        field computed on nodes over the field of view and interpolated (`lens_tfds.field`).
-    field_step: spacing of the light field's nodes, in pixels.
+    levels: rays per pixel side, starting at 1 (the pixel centre); the PSF acts on the last grid.
+    tolerance: one per step up, in units of the first-level image's mean over the arc pixels: a
+        pixel moves up while its mean changes by more (for the first step, while the midpoint
+        rule's error estimate, Laplacian / 24, exceeds it).
+    subgrid_tolerance: below the last level, a pixel also moves up while the midpoint-rule error
+        of its own rays exceeds this (same unit).
+    light_mass: M_sun; lighter subhalos but the most massive deflect through `lens_tfds.field`.
+    field_step: spacing of that field's nodes, pixels.
+    exact_radius: pixels; within it of the SIE centre refined rays are traced in full, elsewhere
+        their smooth deflection comes from a cubic Taylor model on the 5 x 5 pixel centres.
     """
 
     levels: tuple[int, ...] = (1, 2, 4, 8)
