@@ -61,7 +61,7 @@ def sersic_params(source: dict) -> np.ndarray:
     e1, e2 = np.asarray(source["e1"], np.float64), np.asarray(source["e2"], np.float64)
     norm = np.sqrt(np.maximum(np.abs(1 - e1**2 - e2**2), 0.000001))
     n = np.asarray(source["n_sersic"], np.float64)
-    out = np.empty((len(e1), 11))  # filled column by column: np.stack of 11 rows cost 40 us a call
+    out = np.empty((len(e1), 11))  # filled column by column, cheaper than np.stack (docs/BENCHMARKS.md)
     out[:, 0], out[:, 1] = source["center_x"], source["center_y"]
     out[:, 2], out[:, 3], out[:, 5] = (1 - e1) / norm, -e2 / norm, (1 + e1) / norm
     out[:, 4] = out[:, 3]
@@ -115,12 +115,10 @@ def _nfw_deflection(x, y, halos):
     return ax, ay
 
 
-# The NFW sum is most of the cost of the light-subhalo field (hundreds of halos at 625 nodes)
-# and of the heavy subhalos on every ray. Its G(u) = g(u) / u^2 costs three libm calls, which
-# keep the loop scalar; a table in v = sqrt(u) (fine where the log cusp is) read with
-# Catmull-Rom weights keeps it vectorised, 7x faster (measured), and errs by < 2e-7 relative
-# (1.4e-7 just above sqrt(u) = 0.2, 2e-8 beyond 0.5).
-# Beyond the table's range the exact formula is used.
+# G(u) = g(u) / u^2 of the NFW sum, tabulated in v = sqrt(u) (fine where the log cusp is) and
+# read with Catmull-Rom weights, so that the loop over points vectorises where lenstronomy's
+# formula (three libm calls) keeps it scalar; < 2e-7 relative (tested). Outside the table's range
+# the exact formula is used. Its speed and error profile: docs/BENCHMARKS.md.
 _NFW_DV = 1.0 / 256
 _NFW_V0 = 0.2  # below v = 0.2, u = 0.04: the cusp, exact
 _NFW_VMAX = 16.0  # above, u = 256: beyond the field of view of any subhalo here, exact
@@ -296,9 +294,9 @@ def _smooth_deflection(x, y, sie, fx, fy, fo, fd, wu, wv):
 def _sie_grid(n: int, x0: float, d: float, sie: tuple):
     """SIE deflection (arcsec), sheet excluded, at the padded pixel centres x0 + d * (-2 ... n + 1)
     as (n + 4) squared arrays [i, j], with the offsets dx, dy from the SIE centre: the formula of
-    `_sie_deflection` through numpy, whose SIMD arctan and arctanh make it twice as fast as the
-    compiled scalar loop (measured; same values to 4e-16). Kept: a twin and its substructure
-    image differ only in the sheet, which is added to it (read-only arrays)."""
+    `_sie_deflection` through numpy's SIMD arctan and arctanh (faster than the compiled scalar
+    loop: docs/BENCHMARKS.md). Kept: a twin and its substructure image differ only in the sheet,
+    which is added to it (read-only arrays)."""
     g = x0 + d * np.arange(-2, n + 2)
     dx, dy = (g - sie[0])[None, :], (g - sie[1])[:, None]
     b, s, q, c, sn = sie[2:7]
@@ -466,9 +464,8 @@ def sersic(bx: np.ndarray, by: np.ndarray, src: np.ndarray) -> np.ndarray:
     """Surface brightness (counts/s/arcsec^2) of the clumps `src` (`sersic_params`) at the
     source-plane points, shaped like bx.
 
-    The exp and log through numpy, whose SIMD versions are about ten times faster than the
-    scalar ones a compiled loop calls; the arithmetic before and after them in two compiled
-    passes, which replace a dozen numpy ones (2x faster in all, measured).
+    The exp and log go through numpy's SIMD versions, the arithmetic around them through two
+    compiled passes (why: docs/BENCHMARKS.md).
     """
     shape = np.shape(bx)
     bx = np.ascontiguousarray(bx, dtype=np.float64).reshape(-1)
