@@ -182,7 +182,7 @@ def main(argv=None):
     args = parser.parse_args(argv)
     # BLAS on one thread, as every build process runs it (`lens_tfds.example.keyed_example`): the
     # renderer's 79 x 79 products gain nothing from a second thread, whose spinning on the other
-    # core slowed an example 1.7x here (measured); the plain path is timed under the same limit.
+    # core slows an example down (docs/BENCHMARKS.md); the plain path is timed under the same limit.
     threadpoolctl.threadpool_limits(limits=1, user_api="blas")
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}")
     lens_tfds.generate_example("nsub_p01", "train", 1)  # compile the kernels first

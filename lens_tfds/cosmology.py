@@ -31,7 +31,7 @@ def nfw_angles(mass, concentration: float, z_lens: float, z_source: float):
     Returns (Rs, alpha_Rs): scale radius and deflection at Rs, both arcsec, arrays like `mass`.
     At fixed concentration r200, hence Rs, grows as M^(1/3) and alpha_Rs as rho0 Rs^2, so
     lenstronomy's `nfw_physical2angle` of 1 M_sun, scaled, is its value for any mass (to
-    rounding); calling it per catalog cost 0.2 ms of astropy distances.
+    rounding), without astropy distances per catalog.
     """
     mass = np.asarray(mass, dtype=np.float64)
     rs1, alpha1 = _nfw_unit_angles(float(concentration), float(z_lens), float(z_source))

@@ -139,7 +139,7 @@ def keyed_example(index: int, config: VariantConfig, split: str) -> tuple[int, d
     because Beam pickles it by module name and `tfds build` imports the builder under another.
 
     Build processes run BLAS on one thread: the renderer's matrices are small, and the spinning
-    threads of two workers on two cores made each worker 4x slower (measured).
+    threads of several workers slow each other down (docs/BENCHMARKS.md).
     """
     if not _SINGLE_THREADED:
         _SINGLE_THREADED.append(threadpoolctl.threadpool_limits(limits=1, user_api="blas"))
