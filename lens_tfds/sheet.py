@@ -118,8 +118,7 @@ def einstein_radius_near(lens: dict, subhalos: dict | field.SubhaloField | None,
     Inside so narrow a bracket the mean enclosed convergence is nearly linear, so three passes
     find the root: both ends at once, then the secant's root, then the inverse quadratic
     interpolation through those three; the answer is that interpolation again through the three
-    points nearest the root (within 1e-8" of brentq's root over 60 substructure examples,
-    tested; brentq took about six passes).
+    points nearest the root (the tests hold it within 2e-8" of brentq's root; docs/BENCHMARKS.md).
     """
     # The SIE's mean convergence inside r is <kappa>(1") / r (homogeneous of degree -1, its
     # 1e-10" core aside) and the sheet's is kappa_sheet: only the subhalos are summed per pass.
