@@ -7,7 +7,7 @@ starts). On a machine with GPUs, R replicas are the first R GPUs; without, R log
 (`lens-fit --cpu_replicas R`). Three figures per replica count, all at the global batch
 64 x R:
   * train:    `model.fit` steps on batches already in memory, so only the model is timed;
-  * pipeline: `training.data.get_dataset(..., training=True)` alone (shuffle, rotate, batch
+  * pipeline: `training.data.get_dataset(..., training=True)` alone (shuffle, augment, batch
               from the in-memory cache), epochs back to back after a first one that fills the
               cache; the first epoch (read and decode the TFDS files) is shown apart;
   * ratio:    pipeline / train, which must be >= 3 for the pipeline never to starve training.
