@@ -3,10 +3,16 @@ and one extra.
 
 Every number that defines an image lives here, in the units the simulator uses (arcsec, M_sun,
 seconds), so a variant is fully described by its config and nothing else.
+
+Frame of every image: arcsec, origin at the image centre, x along array columns and y along rows;
+pixel [i, j] of an n x n image with pixels d wide has its centre at (x0 + j d, x0 + i d), where
+x0 = -(n - 1) d / 2 (`pixel_centres`).
 """
 from __future__ import annotations
 
 import dataclasses
+
+import numpy as np
 
 POPULATIONS = ("single", "nsub", "fsub", "anywhere")
 AMP_UNITS = ("pixel", "arcsec2")
@@ -96,6 +102,17 @@ class VariantConfig:
     def split_sizes(self) -> dict[str, int]:
         """Number of examples in each split (80/10/10)."""
         return {s: int(round(f * self.num_examples)) for s, f in SPLITS.items()}
+
+
+def first_pixel_centre(num_pixels: int, pixel_scale: float) -> float:
+    """x0: the centre (arcsec) of pixel 0 along either axis, -(n - 1) d / 2."""
+    return float(-(num_pixels - 1) / 2 * pixel_scale)
+
+
+def pixel_centres(num_pixels: int, pixel_scale: float) -> np.ndarray:
+    """(n,) float64: the pixel centres along either axis, arcsec, x0 + d * (0, 1, ..., n - 1).
+    Column j of the image sits at x = centres[j], row i at y = centres[i]."""
+    return first_pixel_centre(num_pixels, pixel_scale) + pixel_scale * np.arange(num_pixels)
 
 
 _TABLE = (

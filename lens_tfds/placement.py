@@ -10,14 +10,14 @@ import functools
 
 import numpy as np
 
-from lens_tfds.config import VariantConfig
+from lens_tfds.config import VariantConfig, first_pixel_centre, pixel_centres
 
 BATCH = 256
 MAX_BATCHES = 64
 
 
 def _radii(n: int, d: float, center_x: float, center_y: float) -> np.ndarray:
-    c = -(n - 1) / 2 * d + d * np.arange(n)
+    c = pixel_centres(n, d)
     return np.sqrt(((c - center_x) ** 2)[None, :] + ((c - center_y) ** 2)[:, None])
 
 
@@ -45,8 +45,8 @@ def bright_pixels(config: VariantConfig, lens: dict, twin: np.ndarray) -> np.nda
 def _band_pixels(config: VariantConfig, lens: dict) -> np.ndarray:
     """Pixels whose square meets the ring band (closest point inside the outer circle and
     farthest point outside the inner one). Squared distances, from one axis at a time."""
-    n, d = config.num_pixels, config.pixel_scale
-    c = -(n - 1) / 2 * d + d * np.arange(n)
+    d = config.pixel_scale
+    c = pixel_centres(config.num_pixels, d)
     dx, dy = np.abs(c - lens["center_x"]), np.abs(c - lens["center_y"])
     near = (np.maximum(dx - d / 2, 0) ** 2)[None, :] + (np.maximum(dy - d / 2, 0) ** 2)[:, None]
     far = ((dx + d / 2) ** 2)[None, :] + ((dy + d / 2) ** 2)[:, None]
@@ -65,7 +65,7 @@ def place_most_massive(rng: np.random.Generator, config: VariantConfig, lens: di
     if not len(eligible):
         return None
     n, d = config.num_pixels, config.pixel_scale
-    x0 = -(n - 1) / 2 * d
+    x0 = first_pixel_centre(n, d)
     for _ in range(MAX_BATCHES):
         pick = eligible[rng.integers(0, len(eligible), BATCH)]
         u = rng.uniform(-0.5, 0.5, size=(2, BATCH))

@@ -15,9 +15,8 @@ Each figure is a small function on numpy / dict inputs (examples as `lens_tfds.g
 returns them or as `tfds.as_numpy` yields them); `main` is a thin argparse front end. TensorFlow
 Datasets is imported only inside `load_examples`, which reads a built config.
 
-Frame: arcsec, origin at the image centre, x along columns and y along rows; pixel [i, j] has
-its centre at (x0 + j d, x0 + i d), x0 = -(n - 1) d / 2. Images are drawn with ``origin="lower"``
-so that y increases upwards.
+Frame: `lens_tfds.config.pixel_centres` (arcsec, origin at the image centre, x along columns, y
+along rows). Images are drawn with ``origin="lower"`` so that y increases upwards.
 """
 from __future__ import annotations
 
@@ -54,12 +53,6 @@ def _config(config):
     return get_config(config) if isinstance(config, str) else config
 
 
-def pixel_centres(config) -> np.ndarray:
-    """1-d pixel centres (arcsec) of the image frame."""
-    n, d = config.num_pixels, config.pixel_scale
-    return -(n - 1) / 2 * d + d * np.arange(n)
-
-
 def _extent(config):
     half = config.fov / 2
     return [-half, half, -half, half]
@@ -77,10 +70,11 @@ def convergence_maps(example: dict, config) -> tuple[np.ndarray, np.ndarray]:
     """
     from lenstronomy.LensModel.lens_model import LensModel
 
+    from lens_tfds.config import pixel_centres
     from lens_tfds.example import _truth, subhalo_lens_params
 
     config = _config(config)
-    c = pixel_centres(config)
+    c = pixel_centres(config.num_pixels, config.pixel_scale)
     x, y = np.meshgrid(c, c)
     lens, _, _ = _truth(example, config)
     smooth = LensModel(["SIE"]).kappa(x, y, [_lenstronomy_lens_kwargs(lens)])

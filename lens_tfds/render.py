@@ -1,8 +1,7 @@
 """Noiseless images: the renderer the datasets use, and the plain lenstronomy reference path.
 
-Coordinates: arcsec, origin at the image centre, x along array columns and y along rows; the
-pixel [i, j] has its centre at (x0 + j * dpix, y0 + i * dpix) with x0 = y0 = -(n - 1) / 2 * dpix.
-Images are in counts/s per pixel: lenstronomy's surface brightness (counts/s/arcsec^2) times the
+Coordinates: the frame of `lens_tfds.config.pixel_centres` (arcsec, origin at the image centre,
+x along array columns and y along rows). Images are in counts/s per pixel: lenstronomy's surface brightness (counts/s/arcsec^2) times the
 pixel area.
 
 The fast path (`render`) makes the same physics as lenstronomy's `ImageModel` at supersampling
@@ -32,7 +31,7 @@ from lenstronomy.LightModel.light_model import LightModel
 from lenstronomy.Util import kernel_util, util
 
 from lens_tfds import field, noise, raytrace
-from lens_tfds.config import VariantConfig
+from lens_tfds.config import VariantConfig, first_pixel_centre, pixel_centres
 
 PSF_TRUNCATION = 5.0  # in PSF sigmas, lenstronomy's default
 
@@ -176,7 +175,7 @@ def _grid(n: int, dpix: float, fwhm: float, numerics: Numerics) -> _Grid:
     local = blur[centre - reach:centre + reach + 1, centre * top:(centre + 1) * top]
     # s x s rays stand for the top-level block with each ray repeated: sum the columns it covers
     blur_local = {s: np.ascontiguousarray(local.reshape(len(local), s, top // s).sum(axis=2)) for s in numerics.levels}
-    return _Grid(n, dpix, float(-(n - 1) / 2 * dpix), blur.reshape(n, n, top).sum(axis=2), blur_local)
+    return _Grid(n, dpix, first_pixel_centre(n, dpix), blur.reshape(n, n, top).sum(axis=2), blur_local)
 
 
 @numba.njit(cache=True, inline="always")
@@ -260,10 +259,10 @@ def _add_refined(image, pixels, done, sb, first, k):
 
 
 @functools.lru_cache(maxsize=4)
-def _exact_pixels(n: int, x0: float, dpix: float, center_x: float, center_y: float, radius: float) -> np.ndarray:
+def _exact_pixels(n: int, dpix: float, center_x: float, center_y: float, radius: float) -> np.ndarray:
     """Flat mask of the pixels whose centre lies within radius (arcsec) of the SIE centre; the
     twin and the substructure image of one lens share it (read-only)."""
-    centre = x0 + dpix * np.arange(n)
+    centre = pixel_centres(n, dpix)
     mask = (np.hypot(centre[None, :] - center_x, centre[:, None] - center_y) <= radius).ravel()
     mask.flags.writeable = False
     return mask
@@ -290,7 +289,7 @@ def render(config: VariantConfig, lens: dict, subhalos: dict | None, source: dic
     smooth_x, smooth_y = np.empty((n + 4, n + 4)), np.empty((n + 4, n + 4))
     bx, by = np.empty(n * n), np.empty(n * n)
     raytrace.trace_centres(n, grid.x0, grid.dpix, sie, halos, fx, fy, fo, fd, smooth_x, smooth_y, bx, by)
-    exact = _exact_pixels(n, grid.x0, grid.dpix, float(lens["center_x"]), float(lens["center_y"]),
+    exact = _exact_pixels(n, grid.dpix, float(lens["center_x"]), float(lens["center_y"]),
                           numerics.exact_radius * grid.dpix)
 
     def brightness(s, pixels):
@@ -338,7 +337,7 @@ def reference_image(config: VariantConfig, lens: dict, subhalos: dict | None, so
     """The plain lenstronomy path: one LensModel with SIE, one NFW per subhalo and CONVERGENCE,
     and an ImageModel at uniform supersampling. Returns (n, n) counts/s per pixel."""
     n, dpix = config.num_pixels, config.pixel_scale
-    x0 = -(n - 1) / 2 * dpix
+    x0 = first_pixel_centre(n, dpix)
     data = ImageData(image_data=np.zeros((n, n)), ra_at_xy_0=x0, dec_at_xy_0=x0,
                      transform_pix2angle=np.eye(2) * dpix)
     psf = PSF(psf_type="GAUSSIAN", fwhm=config.psf_fwhm, pixel_size=dpix, truncation=PSF_TRUNCATION)

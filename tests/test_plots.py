@@ -6,6 +6,7 @@ import pytest
 
 import lens_tfds
 from lens_tfds import plots
+from lens_tfds.config import pixel_centres
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
@@ -92,7 +93,7 @@ def test_convergence_maps_match_truth(nsub_example):
     assert sub.mean() == pytest.approx(-float(nsub_example["lens"]["kappa_sheet"]), rel=0.05)
     # an SIE has kappa = theta_E / (2 r) for a round lens; with |e| <= 0.14 it is within ~15% of that
     lens = nsub_example["lens"]
-    c = plots.pixel_centres(config)
+    c = pixel_centres(config.num_pixels, config.pixel_scale)
     r = np.hypot(c[None, :] - lens["center_x"], c[:, None] - lens["center_y"])
     ring = np.abs(r - 1.0) < 0.05
     assert np.median(smooth[ring]) == pytest.approx(0.5, rel=0.15)
