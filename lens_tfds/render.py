@@ -1,8 +1,8 @@
 """Noiseless images: the renderer the datasets use, and the plain lenstronomy reference path.
 
 Coordinates: the frame of `lens_tfds.config.pixel_centres` (arcsec, origin at the image centre,
-x along array columns and y along rows). Images are in counts/s per pixel: lenstronomy's surface brightness (counts/s/arcsec^2) times the
-pixel area.
+x along array columns and y along rows). Images are in counts/s per pixel: lenstronomy's surface
+brightness (counts/s/arcsec^2) times the pixel area.
 
 The fast path (`render`) makes the same physics as lenstronomy's `ImageModel` at supersampling
 8 with the PSF on the supersampled grid (the converged render), but

@@ -1,11 +1,30 @@
 """The fast renderer against lenstronomy's plain path on the same truths."""
 import numpy as np
 import pytest
+from lenstronomy.Data.imaging_data import ImageData
 from lenstronomy.LensModel.Profiles.nfw import NFW
 
 import lens_tfds
 from lens_tfds import cosmology, render
-from lens_tfds.config import CONFIGS
+from lens_tfds.config import CONFIGS, first_pixel_centre, pixel_centres
+
+
+def test_pixel_centres_are_lenstronomys_pixel_grid():
+    """The frame every module uses: centres d apart, symmetric about 0, and the same points as
+    lenstronomy's ImageData with pixel 0 at x0 (the reference path's grid)."""
+    cfg = CONFIGS["single_p01"]
+    n, d = cfg.num_pixels, cfg.pixel_scale
+    c = pixel_centres(n, d)
+    assert c.shape == (79,) and c[39] == 0.0 and c[0] == first_pixel_centre(n, d) == pytest.approx(-39 * 5 / 79)
+    np.testing.assert_allclose(np.diff(c), 5 / 79, rtol=1e-12)
+    np.testing.assert_allclose(c + c[::-1], 0.0, atol=1e-15)
+    assert c[-1] + d / 2 == pytest.approx(cfg.fov / 2, abs=1e-15)  # the outer pixel edge is the field edge
+    x0 = first_pixel_centre(n, d)
+    data = ImageData(image_data=np.zeros((n, n)), ra_at_xy_0=x0, dec_at_xy_0=x0, transform_pix2angle=np.eye(2) * d)
+    x, y = data.pixel_coordinates
+    np.testing.assert_array_equal(x, np.broadcast_to(c[None, :], (n, n)))  # x along columns
+    np.testing.assert_array_equal(y, np.broadcast_to(c[:, None], (n, n)))  # y along rows
+    assert pixel_centres(4, 0.5).tolist() == [-0.75, -0.25, 0.25, 0.75]  # even n: no pixel at 0
 
 
 def test_nfw_deflection_matches_lenstronomy():
