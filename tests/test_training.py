@@ -20,15 +20,10 @@ CONFIG = "single_p01"
 N_EXAMPLES = 16  # per split
 
 
-@pytest.fixture(scope="session")
-def data_dir(tmp_path_factory):
-    """A tiny built `substructure/single_p01`: 16 examples in each split."""
-    import lens_tfds  # noqa: F401  registers the builder
-
-    root = str(tmp_path_factory.mktemp("tfds"))
-    tfds.builder(f"substructure/{CONFIG}", data_dir=root).download_and_prepare(
-        download_config=tfds.download.DownloadConfig(max_examples_per_split=N_EXAMPLES))
-    return root
+@pytest.fixture
+def data_dir(tiny_data_dir):
+    """A tiny built `substructure/single_p01`: 16 examples in each split (tests/conftest.py)."""
+    return tiny_data_dir
 
 
 def raw_split(data_dir, split):

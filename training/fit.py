@@ -6,9 +6,10 @@ for `--patience` epochs; negative log-likelihood of the softmax output, class we
 w_c = N / N_c, batch 64 per replica. The best model by validation accuracy is `OUT/model.keras`.
 
 Devices: `tf.distribute.MirroredStrategy` over all GPUs when there are any; `--cpu_replicas N`
-splits the CPU into N logical devices so the same multi-replica path runs without a GPU. One
-machine only: `MultiWorkerMirroredStrategy` does not work with Keras 3 `fit` on these versions
-(keras-team/keras#20585).
+splits the CPU into N logical devices so the same multi-replica path runs without a GPU. With
+TF_CONFIG set, this process is one worker of a cluster, trained by the custom loop of
+`training.multiworker` (Keras 3 `fit` does not run under `MultiWorkerMirroredStrategy`,
+keras-team/keras#20585).
 
 Run folder OUT: `run.json` (arguments and status), `metrics.csv` (one row per epoch, `epoch`
 from 0), `model.keras` (best), `logs/` (TensorBoard), `backup/` (resume state). Running the same
@@ -17,10 +18,11 @@ command again after an interruption (even kill -9) resumes after the last finish
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import os
 import sys
+
+from training.cli import UsageError, fail, non_negative_int, positive_float, positive_int
 
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")  # keep C++ start-up chatter out of the log
 
@@ -33,40 +35,6 @@ BACKUP_DIR = "backup"
 # cpu_replicas may change between attempts (moved data, another machine).
 RUN_KEYS = ("config", "model", "epochs", "fine_tune_epochs", "patience", "batch_size", "seed",
             "learning_rate", "fine_tune_learning_rate", "augment", "train_examples")
-
-
-class UsageError(Exception):
-    """Bad input: reported as one line on stderr with exit code 2."""
-
-
-def positive_int(text: str) -> int:
-    """argparse type: an integer > 0."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if value <= 0:
-        raise argparse.ArgumentTypeError(f"must be positive, got {value}")
-    return value
-
-
-def non_negative_int(text: str) -> int:
-    """argparse type: an integer >= 0."""
-    value = int(text) if text.lstrip("-").isdigit() else None
-    if value is None or value < 0:
-        raise argparse.ArgumentTypeError(f"must be a non-negative integer, got {text!r}")
-    return value
-
-
-def positive_float(text: str) -> float:
-    """argparse type: a float > 0."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not value > 0:
-        raise argparse.ArgumentTypeError(f"must be positive, got {value}")
-    return value
 
 
 def make_parser() -> argparse.ArgumentParser:
@@ -135,10 +103,13 @@ def run_record(args: argparse.Namespace) -> dict:
     return {k: v for k, v in vars(args).items()}
 
 
-def prepare_run_folder(args: argparse.Namespace) -> tuple[dict, int]:
-    """Creates or checks OUT; returns (run.json contents, epoch to resume at).
+def prepare_run_folder(args: argparse.Namespace, loop: str = "fit") -> tuple[dict, int]:
+    """Creates or checks OUT for a run trained by `loop` ("fit" or "multiworker", whose resume
+    states differ); returns (run.json contents, epoch to resume at: Keras fit's backup epoch, 0
+    for "multiworker", which reads its own checkpoint).
 
-    Raises UsageError if OUT holds a different run, or files of a run without run.json.
+    Raises UsageError if OUT holds a different run, files of a run without run.json, or a
+    backup of the other loop.
     """
     out = args.out
     run_path = os.path.join(out, RUN_FILE)
@@ -150,6 +121,10 @@ def prepare_run_folder(args: argparse.Namespace) -> tuple[dict, int]:
         if diff:
             shown = ", ".join(f"{k}={old['args'].get(k)!r} (now {record[k]!r})" for k in diff)
             raise UsageError(f"{out} holds a different run ({shown}); use another --out")
+        started = old.get("loop", "fit")
+        if started != loop and os.path.isdir(os.path.join(out, BACKUP_DIR)):
+            how = "without TF_CONFIG" if started == "fit" else "with TF_CONFIG"
+            raise UsageError(f"{out} was started by the {started} loop; resume it {how}")
         state = old
     else:
         if os.path.isdir(out) and any(os.path.exists(os.path.join(out, n))
@@ -157,10 +132,11 @@ def prepare_run_folder(args: argparse.Namespace) -> tuple[dict, int]:
             raise UsageError(f"{out} holds training files but no {RUN_FILE}; use another --out")
         state = {"status": "running"}
     state["args"] = record
+    state["loop"] = loop
     os.makedirs(out, exist_ok=True)
     with open(run_path, "w") as f:
         json.dump(state, f, indent=2)
-    return state, backup_epoch(out)
+    return state, backup_epoch(out) if loop == "fit" else 0
 
 
 def backup_epoch(out: str) -> int:
@@ -172,120 +148,41 @@ def backup_epoch(out: str) -> int:
         return int(json.load(f)["epoch"])
 
 
-def read_metrics(path: str) -> list[dict]:
-    """Returns the rows of a metrics.csv (values as float, epoch as int); [] if absent."""
-    if not os.path.exists(path):
-        return []
-    with open(path, newline="") as f:
-        return [{k: (int(v) if k == "epoch" else float(v)) for k, v in row.items() if v != ""}
-                for row in csv.DictReader(f)]
-
-
 # ----------------------------------------------------------------------------- callbacks
 
-def make_callbacks(args, out: str, resume_epoch: int, history: list[dict], sample_images):
-    """Returns the Keras callbacks, in the order they must run.
+def make_callbacks(args, out: str, resume_epoch: int, history: list[dict], sample_images,
+                   chief: bool = True) -> list:
+    """Returns the run's Keras callbacks, in the order they must run, without the backup.
 
-    Epoch-end writers (metrics.csv, best model, TensorBoard) come before BackupAndRestore, so a
-    kill between them makes the resumed run redo that epoch (and metrics.csv drops rows from
-    `resume_epoch` on) rather than lose its row.
+    The writers (metrics.csv, best model, TensorBoard, input images) are the chief's only; every
+    worker keeps the schedule and the fine-tuning stop, so all stop together. The backup must
+    come after these, so that a kill between them redoes the epoch (and metrics.csv drops rows
+    from `resume_epoch` on) rather than lose its row.
     """
     import keras
-    import tensorflow as tf
-
-    class PaperSchedule(keras.callbacks.Callback):
-        """Learning rate by epoch: learning_rate, then fine_tune_learning_rate; logged."""
-
-        def on_epoch_begin(self, epoch, logs=None):
-            lr = args.learning_rate if epoch < args.epochs else args.fine_tune_learning_rate
-            self.model.optimizer.learning_rate.assign(lr)
-
-        def on_epoch_end(self, epoch, logs=None):
-            if logs is not None:
-                logs["learning_rate"] = float(keras.ops.convert_to_numpy(
-                    self.model.optimizer.learning_rate))
-
-    class EpochCSV(keras.callbacks.Callback):
-        """metrics.csv with one row per epoch; rows from a redone epoch replace the old ones."""
-
-        def __init__(self, path):
-            super().__init__()
-            self.path = path
-            self.fields = None
-
-        def on_train_begin(self, logs=None):
-            rows = [r for r in read_metrics(self.path) if r["epoch"] < resume_epoch]
-            self.fields = list(rows[0]) if rows else None
-            self._write(rows, "w")
-
-        def on_epoch_end(self, epoch, logs=None):
-            row = {"epoch": epoch, **{k: float(v) for k, v in (logs or {}).items()}}
-            self.fields = self.fields or ["epoch"] + sorted(k for k in row if k != "epoch")
-            self._write([row], "a")
-
-        def _write(self, rows, mode):
-            with open(self.path, mode, newline="") as f:
-                if self.fields is None:
-                    return
-                writer = csv.DictWriter(f, fieldnames=self.fields, extrasaction="ignore")
-                if mode == "w" or f.tell() == 0:
-                    writer.writeheader()
-                writer.writerows(rows)
-                f.flush()
-                os.fsync(f.fileno())
-
-    class FineTuneEarlyStopping(keras.callbacks.Callback):
-        """Stops fine-tuning after `patience` epochs without a better val_accuracy. Its state
-        is the per-epoch history, so it survives a resume."""
-
-        def __init__(self):
-            super().__init__()
-            self.val = {r["epoch"]: r["val_accuracy"] for r in history
-                        if r["epoch"] < resume_epoch and "val_accuracy" in r}
-
-        def on_epoch_end(self, epoch, logs=None):
-            self.val[epoch] = float(logs["val_accuracy"])
-            if epoch < args.epochs:
-                return
-            tuned = [(e, v) for e, v in sorted(self.val.items()) if e >= args.epochs]
-            best_epoch = max(tuned, key=lambda ev: (ev[1], -ev[0]))[0]
-            if epoch - best_epoch >= args.patience:
-                print(f"\nEarly stop: val_accuracy has not improved since epoch {best_epoch}.")
-                self.model.stop_training = True
-
-    class InputImages(keras.callbacks.Callback):
-        """Writes a few training (rotated) and validation input images to TensorBoard."""
-
-        def on_train_begin(self, logs=None):
-            if resume_epoch > 0 or not sample_images:
-                return
-            writer = tf.summary.create_file_writer(os.path.join(out, LOG_DIR, "images"))
-            with writer.as_default():
-                for name, images in sample_images.items():
-                    x = tf.convert_to_tensor(images)
-                    low = tf.reduce_min(x, axis=(1, 2, 3), keepdims=True)
-                    high = tf.reduce_max(x, axis=(1, 2, 3), keepdims=True)
-                    tf.summary.image(name, (x - low) / tf.maximum(high - low, 1e-12), step=0,
-                                     max_outputs=len(images))
-            writer.close()
+    from training import callbacks as cb
 
     previous = [r["val_accuracy"] for r in history if r["epoch"] < resume_epoch and "val_accuracy" in r]
+    schedule = cb.PaperSchedule(args.epochs, args.learning_rate, args.fine_tune_learning_rate)
+    stopping = cb.FineTuneEarlyStopping(
+        args.epochs, args.patience, [r for r in history if r["epoch"] < resume_epoch])
+    if not chief:
+        return [schedule, stopping]
     return [
-        PaperSchedule(),
-        EpochCSV(os.path.join(out, METRICS_FILE)),
+        schedule,
+        cb.EpochCSV(os.path.join(out, METRICS_FILE), resume_epoch),
         keras.callbacks.ModelCheckpoint(
             os.path.join(out, MODEL_FILE), monitor="val_accuracy", mode="max",
             save_best_only=True, initial_value_threshold=max(previous) if previous else None),
-        FineTuneEarlyStopping(),
+        stopping,
         keras.callbacks.TensorBoard(os.path.join(out, LOG_DIR), write_graph=False),
-        InputImages(),
-        keras.callbacks.BackupAndRestore(os.path.join(out, BACKUP_DIR)),
+        cb.InputImages(os.path.join(out, LOG_DIR, "images"), {} if resume_epoch else sample_images),
     ]
 
 
 # ----------------------------------------------------------------------------- training
 
-def compile_model(name: str, learning_rate: float):
+def compile_model(name: str, learning_rate: float, jit_compile="auto"):
     """Returns `models.build_model(name)` compiled with Adam, NLL loss and accuracy."""
     import keras
     import models
@@ -293,27 +190,75 @@ def compile_model(name: str, learning_rate: float):
     model = models.build_model(name)
     model.compile(optimizer=keras.optimizers.Adam(learning_rate),
                   loss=keras.losses.SparseCategoricalCrossentropy(),  # NLL of softmax output
-                  metrics=["accuracy"])
+                  metrics=["accuracy"], jit_compile=jit_compile)
     return model
 
 
-def train(args: argparse.Namespace, extra_callbacks=()) -> dict:
-    """Runs (or resumes) a training run; returns the final run.json contents.
-
-    extra_callbacks run after the standard ones (tests use one to interrupt a run).
-    """
-    strategy = make_strategy(args.cpu_replicas)  # first: TF must not have set up devices yet
-    replicas = strategy.num_replicas_in_sync
-    print(f"replicas: {replicas}", flush=True)
-
-    import keras
+def check_inputs(args: argparse.Namespace) -> None:
+    """Raises UsageError for an unknown model and DataError for a config not built."""
     import models
     from training import data
 
     if args.model not in models.available_models():
         raise UsageError(f"unknown model {args.model!r}; available: {', '.join(models.available_models())}")
     data.check_built(args.config, args.data_dir)
-    state, resume_epoch = prepare_run_folder(args)
+
+
+def train_split(args: argparse.Namespace) -> str:
+    """Returns the TFDS split that trains the run: "train", or its first --train_examples."""
+    return f"train[:{args.train_examples}]" if args.train_examples else "train"
+
+
+def sample_images(args: argparse.Namespace) -> dict:
+    """Returns {"train_rotated", "validation"}: --num_log_images input images of each, as the
+    network sees them; {} when none are asked for."""
+    from training import data
+
+    if not args.num_log_images:
+        return {}
+    # From uncached twins of the pipelines: a partial read of a cached dataset here left the
+    # validation cache holding only the images read (docs/RESULTS.md, builder 1.2.0).
+    k = args.num_log_images
+    pick = lambda split, training: next(iter(data.get_dataset(  # noqa: E731
+        args.config, args.data_dir, split, k, training, args.seed, cache=False,
+        augmentation=args.augment)))[0].numpy()
+    return {"train_rotated": pick(train_split(args), True), "validation": pick("validation", False)}
+
+
+def finish_run(args: argparse.Namespace, state: dict, **facts) -> dict:
+    """Marks the run finished in OUT/run.json, with `facts` (replicas, batch, weights); returns it."""
+    state.update(status="finished", **facts)
+    with open(os.path.join(args.out, RUN_FILE), "w") as f:
+        json.dump(state, f, indent=2)
+    return state
+
+
+def train(args: argparse.Namespace, extra_callbacks=()) -> dict:
+    """Runs (or resumes) a training run; returns the final run.json contents.
+
+    With TF_CONFIG in the environment the run is one worker of a multi-worker cluster
+    (`training.multiworker`); without it, Keras `fit` on this machine. extra_callbacks run after
+    the standard ones (tests use one to interrupt a run).
+    """
+    from training import multiworker
+
+    cluster = multiworker.cluster_from_env()
+    if cluster is not None:
+        if args.cpu_replicas:
+            raise UsageError("--cpu_replicas does not combine with TF_CONFIG: a multi-worker run "
+                             "has one CPU replica per worker")
+        return multiworker.train(args, cluster, extra_callbacks)
+
+    strategy = make_strategy(args.cpu_replicas)  # first: TF must not have set up devices yet
+    replicas = strategy.num_replicas_in_sync
+    print(f"workers: 1, replicas: {replicas}", flush=True)
+
+    import keras
+    from training import data
+    from training.callbacks import read_metrics
+
+    check_inputs(args)
+    state, resume_epoch = prepare_run_folder(args, "fit")
     if state.get("status") == "finished":
         print(f"{args.out}: this run has already finished; best model in {MODEL_FILE}")
         return state
@@ -324,50 +269,36 @@ def train(args: argparse.Namespace, extra_callbacks=()) -> dict:
 
     keras.utils.set_random_seed(args.seed)
     global_batch = args.batch_size * replicas
-    train_split = f"train[:{args.train_examples}]" if args.train_examples else "train"
-    weights = data.class_weights(args.config, args.data_dir, train_split)
+    weights = data.class_weights(args.config, args.data_dir, train_split(args))
     print(f"global batch: {global_batch}; class weights: {weights}", flush=True)
     # Plain tf.data datasets: Keras distributes them itself (and maps class_weight onto them).
     cache = not args.no_cache
-    train_ds = data.get_dataset(args.config, args.data_dir, train_split, global_batch, True, args.seed,
-                                cache=cache, augmentation=args.augment)
+    train_ds = data.get_dataset(args.config, args.data_dir, train_split(args), global_batch, True,
+                                args.seed, cache=cache, augmentation=args.augment)
     val_ds = data.get_dataset(args.config, args.data_dir, "validation", global_batch, False,
                               cache=cache)
-    samples = {}
-    if args.num_log_images:
-        # From uncached twins of the pipelines: a partial read of a cached dataset here left the
-        # validation cache holding only the images read, and every epoch was then validated on
-        # those few (measured: 69 of 8,000).
-        k = args.num_log_images
-        pick = lambda split, training: next(iter(data.get_dataset(  # noqa: E731
-            args.config, args.data_dir, split, k, training, args.seed, cache=False,
-            augmentation=args.augment)))[0].numpy()
-        samples = {"train_rotated": pick("train", True), "validation": pick("validation", False)}
+    samples = sample_images(args)
 
     with strategy.scope():
         model = compile_model(args.model, args.learning_rate)
     callbacks = make_callbacks(args, args.out, resume_epoch, history, samples)
+    callbacks.append(keras.callbacks.BackupAndRestore(os.path.join(args.out, BACKUP_DIR)))
     model.fit(train_ds, validation_data=val_ds, epochs=total_epochs, class_weight=weights,
               shuffle=False,  # the dataset shuffles itself
               callbacks=callbacks + list(extra_callbacks))
-
-    state.update(status="finished", replicas=replicas, global_batch=global_batch,
-                 class_weights={str(k): v for k, v in weights.items()})
-    with open(os.path.join(args.out, RUN_FILE), "w") as f:
-        json.dump(state, f, indent=2)
-    return state
+    return finish_run(args, state, workers=1, replicas=replicas, global_batch=global_batch,
+                      class_weights={str(k): v for k, v in weights.items()})
 
 
 def main(argv: list[str] | None = None) -> int:
     """Console entry point: parses argv, trains, returns 0; bad input exits 2 with one line."""
-    parser = make_parser()
-    args = parser.parse_args(argv)
+    args = make_parser().parse_args(argv)
     from training.data import DataError
 
     try:
         train(args)
     except (UsageError, DataError) as err:
-        parser.exit(2, f"lens-fit: error: {err}\n")
+        return fail("lens-fit", err)
     return 0
 
 
