@@ -29,6 +29,7 @@ import tensorflow_datasets as tfds
 DATASET = "substructure"
 NUM_CLASSES = 2
 SHUFFLE_BUFFER = 10_000
+PIPELINE_SEED_STRIDE = 1_000_003  # seed offset between the input pipelines of a cluster
 
 
 class DataError(ValueError):
@@ -44,12 +45,15 @@ def built_configs(data_dir: str) -> list[str]:
                   if tf.io.gfile.glob(os.path.join(root, c.rstrip("/"), "*", "dataset_info.json")))
 
 
-def check_built(config_name: str, data_dir: str) -> tfds.core.DatasetBuilder:
-    """Returns the TFDS builder of a prepared `substructure/config_name` in data_dir.
+def check_built(config_name: str, data_dir: str | None) -> tfds.core.DatasetBuilder:
+    """Returns the TFDS builder of a prepared `substructure/config_name` in data_dir (None: TFDS's
+    default folder).
 
     The builder is read from the prepared files, so `lens_tfds` (the simulator, slow to import)
     is not needed to train. Raises DataError with a message that says how to build it.
     """
+    if data_dir is None:
+        data_dir = tfds.core.constants.DATA_DIR  # TFDS's own default ($TFDS_DATA_DIR)
     if not tf.io.gfile.isdir(data_dir):
         raise DataError(f"data_dir {data_dir!r} does not exist")
     try:
@@ -72,14 +76,44 @@ def split_size(config_name: str, data_dir: str, split: str) -> int:
 
 
 def load_split(config_name: str, data_dir: str, split: str, shuffle_files: bool = False,
-               seed: int = 0) -> tf.data.Dataset:
+               seed: int = 0, input_context=None) -> tf.data.Dataset:
     """Returns unbatched (image float32 (79,79,1), label int64) pairs of one split, in file order
-    unless shuffle_files."""
+    unless shuffle_files.
+
+    input_context (a `tf.distribute.InputContext`): only this input pipeline's share, its files
+    (TFDS's `ReadConfig(input_context=...)`) when the split has a file for every pipeline, else
+    every num_input_pipelines-th example (`shard_sizes` counts either).
+    """
     check_built(config_name, data_dir)
+    by_files = input_context is not None and _by_files(config_name, data_dir, split, input_context)
     # as_supervised decodes faster here than PartialDecoding of the two features.
-    return tfds.load(
+    ds = tfds.load(
         f"{DATASET}/{config_name}", data_dir=data_dir, split=split, shuffle_files=shuffle_files,
-        as_supervised=True, read_config=tfds.ReadConfig(shuffle_seed=seed, try_autocache=False))
+        as_supervised=True, read_config=tfds.ReadConfig(
+            shuffle_seed=seed, try_autocache=False, input_context=input_context if by_files else None))
+    if input_context is not None and not by_files:
+        ds = ds.shard(input_context.num_input_pipelines, input_context.input_pipeline_id)
+    return ds
+
+
+def _file_takes(config_name: str, data_dir: str, split: str) -> list[int]:
+    """Returns the number of examples read from each file of `split` (a subsplit too)."""
+    info = check_built(config_name, data_dir).info
+    return [f.take for f in info.splits[split].file_instructions]
+
+
+def _by_files(config_name, data_dir, split, input_context) -> bool:
+    return len(_file_takes(config_name, data_dir, split)) >= input_context.num_input_pipelines
+
+
+def shard_sizes(config_name: str, data_dir: str, split: str, num_pipelines: int) -> list[int]:
+    """Returns the number of examples that each of `num_pipelines` input pipelines reads of
+    `split` (`load_split` with an input_context)."""
+    takes = _file_takes(config_name, data_dir, split)
+    if len(takes) >= num_pipelines:
+        return [sum(takes[i::num_pipelines]) for i in range(num_pipelines)]
+    total = sum(takes)
+    return [len(range(i, total, num_pipelines)) for i in range(num_pipelines)]
 
 
 AUGMENTATIONS = ("d4", "rotate", "d4_rotate", "none")
@@ -183,7 +217,8 @@ def augment(images, seed, augmentation: str) -> tf.Tensor:
 
 def get_dataset(config_name: str, data_dir: str, split: str, batch_size: int, training: bool,
                 seed: int = 0, cache: bool = True,
-                augmentation: str = DEFAULT_AUGMENTATION) -> tf.data.Dataset:
+                augmentation: str = DEFAULT_AUGMENTATION, input_context=None,
+                num_batches: int | None = None) -> tf.data.Dataset:
     """Returns a batched, prefetched tf.data.Dataset of (image (B,79,79,1) float32, label (B,) int64).
 
     training=True: examples shuffled anew each epoch and every image transformed by
@@ -193,20 +228,36 @@ def get_dataset(config_name: str, data_dir: str, split: str, batch_size: int, tr
     2 GB for a full 80,000-image training split): decoding TFDS records is the slowest step
     of the pipeline, and with the cache the shuffle can span the whole split.
     The last batch may be smaller than batch_size.
+
+    input_context: read only this input pipeline's share (`load_split`); pipeline i > 0 draws its
+    shuffle and transforms from seed + i * PIPELINE_SEED_STRIDE, so pipeline 0 is the one-machine
+    dataset. num_batches: exactly this many full batches per pass (training only), so that every
+    worker of a cluster takes the same number of steps.
     """
     if batch_size <= 0:
         raise DataError(f"batch_size must be positive, got {batch_size}")
     if augmentation not in AUGMENTATIONS:
         raise DataError(f"augmentation {augmentation!r} is not one of {', '.join(AUGMENTATIONS)}")
-    ds = load_split(config_name, data_dir, split, shuffle_files=training, seed=seed)
+    if input_context is not None:
+        seed += PIPELINE_SEED_STRIDE * input_context.input_pipeline_id
+    ds = load_split(config_name, data_dir, split, shuffle_files=training, seed=seed,
+                    input_context=input_context)
     if cache:
         ds = ds.cache()
     if not training:
         return ds.batch(batch_size).prefetch(tf.data.AUTOTUNE)
-    # Cached elements are shared, not copied, by the shuffle buffer: shuffle the whole split.
-    buffer = split_size(config_name, data_dir, split) if cache else SHUFFLE_BUFFER
+    # Cached elements are shared, not copied, by the shuffle buffer: shuffle the whole share.
+    if cache:
+        pipelines = input_context.num_input_pipelines if input_context is not None else 1
+        buffer = max(shard_sizes(config_name, data_dir, split, pipelines))
+    else:
+        buffer = SHUFFLE_BUFFER
     ds = ds.shuffle(buffer, seed=seed, reshuffle_each_iteration=True)
-    ds = ds.batch(batch_size, num_parallel_calls=tf.data.AUTOTUNE)
+    if num_batches is None:
+        ds = ds.batch(batch_size, num_parallel_calls=tf.data.AUTOTUNE)
+    else:
+        ds = ds.batch(batch_size, drop_remainder=True, num_parallel_calls=tf.data.AUTOTUNE)
+        ds = ds.take(num_batches)
     # One int64 per batch, a different stream each epoch but the same streams for a given seed.
     batch_seeds = tf.data.Dataset.random(seed=seed, rerandomize_each_iteration=True)
     ds = tf.data.Dataset.zip(batch_seeds, ds)
