@@ -31,7 +31,7 @@ import numpy as np
 from scipy import stats
 
 from training import calibration, runs
-from training.fit import positive_int
+from training.cli import positive_int
 
 MASS_EDGES = (1e8, 5e8, 1e9, 5e9, 1e10, 5e10, 1e11)  # M_sun, the paper's Fig. 4 bins
 DELTA_CHI2_EDGES = (0.0, 1.0, 4.0, 9.0, 25.0, 100.0, 400.0, math.inf)
@@ -213,18 +213,12 @@ def predict_split(model, config: str, data_dir, split: str, batch_size: int = 25
     """
     import tensorflow as tf
     import tensorflow_datasets as tfds
-    import lens_tfds  # also registers the builder with TFDS
+    from training.data import DataError, check_built
     try:
-        lens_tfds.get_config(config)
-    except ValueError as err:
+        builder = check_built(config, data_dir)  # never build here: 100k images are no side effect
+    except DataError as err:
         raise EvaluateError(str(err)) from None
-    builder = tfds.builder(f"substructure/{config}", data_dir=data_dir)
     where = data_dir or "the default TFDS folder"
-    # Never build here: a missing config must be an error, not a silent 100k-image simulation.
-    if not builder.is_prepared():
-        raise EvaluateError(
-            f"substructure/{config} is not built in {where}; build it with: tfds build "
-            f"lens_tfds/substructure --config {config}" + (f" --data_dir {data_dir}" if data_dir else ""))
     try:
         ds = builder.as_dataset(split=split, shuffle_files=False)
     except Exception as err:  # tfds raises several types for a bad split name
@@ -279,14 +273,15 @@ def ensure_temperature(run: Path, model, config: str, data_dir, batch_size: int,
 
 def evaluate_run(model_dir, config: str | None, data_dir, split: str, out=None,
                  threshold: float = THRESHOLD, batch_size: int = 256,
-                 refit_calibration: bool = False) -> dict:
+                 refit_calibration: bool = False, network: str | None = None) -> dict:
     """Evaluate a run on a split; write metrics.json and the plots into `out`; return metrics.
 
-    `model_dir` None means the shipped network. `config` None means the run's own config.
+    `model_dir` None means the shipped network `network` (default runs.DEFAULT_SHIPPED). `config`
+    None means the run's own config.
     `out` None means eval/<config>; the folder actually used is metrics["out"].
     Raises runs.RunError or EvaluateError with a message for the user.
     """
-    run, description = runs.resolve_run(model_dir)
+    run, description = runs.resolve_run(model_dir, network)
     print(f"lens-evaluate: using {description}", file=sys.stderr)
     trained_on = runs.run_config(run)
     config = config or trained_on
@@ -466,9 +461,10 @@ def _parser() -> argparse.ArgumentParser:
         description="Accuracy per m_high bin (the paper's Fig. 4), per ideal-observer delta_chi2 "
                     "bin, ROC AUC and calibration of a trained network on a dataset split; or, "
                     "with --compare, several such evaluations on one figure.")
-    parser.add_argument("--model_dir", default=None,
-                        help="lens-fit run folder; default: the network shipped for "
-                             f"{runs.DEFAULT_SHIPPED}")
+    parser.add_argument("--model_dir", default=None, help="lens-fit run folder")
+    parser.add_argument("--network", default=None, metavar="NAME",
+                        help="a network shipped with the package (lens-predict --list); default: "
+                             f"{runs.DEFAULT_SHIPPED}, the paper's network")
     parser.add_argument("--config", default=None,
                         help="dataset config to evaluate on (default: the run's own config)")
     parser.add_argument("--data_dir", default=None, help="TFDS data folder (default: TFDS's own)")
@@ -501,7 +497,8 @@ def main(argv=None) -> int:
         if not 0.0 < args.threshold < 1.0:
             raise EvaluateError(f"--threshold {args.threshold} must lie strictly between 0 and 1")
         metrics = evaluate_run(args.model_dir, args.config, args.data_dir, args.split, args.out,
-                               args.threshold, args.batch_size, args.refit_calibration)
+                               args.threshold, args.batch_size, args.refit_calibration,
+                               args.network)
     except (runs.RunError, EvaluateError) as err:
         print(f"lens-evaluate: {err}", file=sys.stderr)
         return 2

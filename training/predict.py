@@ -1,12 +1,14 @@
 """lens-predict: substructure probabilities for lens images in FITS or .npy files.
 
-    lens-predict [--model_dir RUN] [--out results.csv] FILE [FILE ...]
+    lens-predict [--model_dir RUN | --network NAME] [--out DIR] FILE [FILE ...]
+    lens-predict --list
 
 Each file holds one 79 x 79 image or a stack of them ((N, 79, 79) or (N, 79, 79, 1)); FITS files
 are read from their first HDU that holds an image. Images must be in the units of the training
 data (counts/s per pixel, same pixel scale), since the network sees raw pixel values. One line per
 image goes to stdout: `file<TAB>index<TAB>p_substructure`. A bad file is reported on stderr with
 its name and the problem; the other files are still classified, and the exit status is 1.
+`--out DIR` also writes them to DIR/predictions.csv (a path ending in .csv is that file).
 """
 from __future__ import annotations
 
@@ -18,12 +20,13 @@ from pathlib import Path
 import numpy as np
 
 from training import calibration, runs
-from training.fit import positive_int
+from training.cli import positive_int
 
 IMAGE_SHAPE = (79, 79)
 FITS_SUFFIXES = (".fits", ".fit", ".fts", ".fits.gz", ".fit.gz", ".fts.gz")
 EXIT_BAD_FILE = 1
 EXIT_NO_NETWORK = 2
+PREDICTIONS_FILE = "predictions.csv"
 
 
 class ImageFileError(Exception):
@@ -110,24 +113,59 @@ def _parser() -> argparse.ArgumentParser:
                     "file, index in the file, p_substructure (tab-separated).",
         epilog="Exit status: 0 all files classified, 1 some file was bad (the good ones are "
                "still printed), 2 no usable network or bad arguments.")
-    parser.add_argument("files", nargs="+", metavar="FILE", help="FITS or .npy files")
+    parser.add_argument("files", nargs="*", metavar="FILE", help="FITS or .npy files")
     parser.add_argument("--model_dir", default=None,
-                        help="lens-fit run folder (model.keras, optional calibration.json); "
-                             f"default: the network shipped for {runs.DEFAULT_SHIPPED}")
-    parser.add_argument("--out", default=None, metavar="FILE.csv",
-                        help="also write a CSV with columns file, index, p_substructure")
+                        help="lens-fit run folder (model.keras, optional calibration.json)")
+    parser.add_argument("--network", default=None, metavar="NAME",
+                        help="a network shipped with the package (see --list); default: "
+                             f"{runs.DEFAULT_SHIPPED}, the paper's network")
+    parser.add_argument("--list", action="store_true",
+                        help="list the shipped networks with their test metrics, and exit")
+    parser.add_argument("--out", default=None, metavar="DIR",
+                        help=f"also write DIR/{PREDICTIONS_FILE} with columns file, index, "
+                             "p_substructure (a path ending in .csv is that file)")
     parser.add_argument("--no_calibration", action="store_true",
                         help="ignore RUN/calibration.json and print the raw softmax probability")
     parser.add_argument("--batch_size", type=positive_int, default=256)
     return parser
 
 
+def predictions_path(out: str) -> Path:
+    """Returns the CSV that `--out OUT` names: OUT itself if it ends in .csv, else OUT/predictions.csv."""
+    out = Path(out)
+    return out if out.suffix.lower() == ".csv" else out / PREDICTIONS_FILE
+
+
+def print_networks() -> None:
+    """Prints one line per shipped network: name, config, model, and its test metrics."""
+    def fmt(value):
+        return "n/a" if value is None else f"{value:.3f}"
+
+    names = runs.shipped_networks()
+    if not names:
+        print("no networks are shipped with this package")
+        return
+    print(f"{'network':<16} {'config':<16} {'model':<12} {'split':<6} {'n':>6} {'accuracy':>8} "
+          f"{'AUC':>6} {'macro-only':>10}")
+    for name in names:
+        s = runs.network_summary(name)
+        default = "  (default)" if name == runs.DEFAULT_SHIPPED else ""
+        print(f"{name:<16} {s['config'] or 'n/a':<16} {s['model'] or 'n/a':<12} "
+              f"{s['split'] or 'n/a':<6} {s['n'] if s['n'] is not None else 'n/a':>6} "
+              f"{fmt(s['accuracy']):>8} {fmt(s['roc_auc']):>6} {fmt(s['macro_only']):>10}{default}")
+
+
 def main(argv=None) -> int:
     """Run lens-predict on `argv` (default sys.argv[1:]); returns the exit status."""
     parser = _parser()
     args = parser.parse_args(argv)
+    if args.list:
+        print_networks()
+        return 0
+    if not args.files:
+        parser.error("give FILE(s) to classify, or --list")
     try:
-        run, description = runs.resolve_run(args.model_dir)
+        run, description = runs.resolve_run(args.model_dir, args.network)
         temperature = None
         info = None if args.no_calibration else calibration.read_calibration(run)
         if info is not None and not calibration.matches_model(info, runs.model_digest(run)):
@@ -169,14 +207,17 @@ def main(argv=None) -> int:
     for name, index, prob in rows:
         print(f"{name}\t{index}\t{prob:.6f}")
     if args.out:
+        out = predictions_path(args.out)
         try:
-            with open(args.out, "w", newline="") as handle:
+            out.parent.mkdir(parents=True, exist_ok=True)
+            with open(out, "w", newline="") as handle:
                 writer = csv.writer(handle)
                 writer.writerow(["file", "index", "p_substructure"])
                 writer.writerows((name, index, f"{prob:.6f}") for name, index, prob in rows)
         except OSError as err:
             print(f"lens-predict: cannot write --out {args.out}: {err}", file=sys.stderr)
             return EXIT_BAD_FILE
+        print(f"lens-predict: wrote {out}", file=sys.stderr)
     if failed:
         print(f"lens-predict: {failed} of {len(args.files)} file(s) could not be classified",
               file=sys.stderr)

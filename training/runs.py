@@ -28,25 +28,58 @@ def shipped_dir(config: str = DEFAULT_SHIPPED) -> Path:
     return Path(str(resources.files("training").joinpath("shipped", config)))
 
 
-def resolve_run(model_dir: str | None, config: str = DEFAULT_SHIPPED) -> tuple[Path, str]:
-    """(RUN folder, description) for `model_dir`, or for the shipped network when it is None.
+def shipped_networks() -> list[str]:
+    """Returns the names of the networks shipped with the package (folders with a model.keras)."""
+    root = shipped_dir(DEFAULT_SHIPPED).parent
+    if not root.is_dir():
+        return []
+    return sorted(p.name for p in root.iterdir() if (p / MODEL_FILE).is_file())
 
-    The description names the network for messages ("RUN" or "shipped nsub_p01 network at ...").
-    Raises RunError when the folder has no model.keras, saying how to get one.
+
+def resolve_run(model_dir: str | None, network: str | None = None) -> tuple[Path, str]:
+    """(RUN folder, description) for `model_dir`, or for the shipped network `network` (default
+    DEFAULT_SHIPPED) when model_dir is None.
+
+    The description names the network for messages ("RUN" or "the shipped nsub_p01 network at
+    ..."). Raises RunError when both are given, for an unknown network, or when the folder has
+    no model.keras, saying how to get one.
     """
+    if model_dir is not None and network is not None:
+        raise RunError("give --model_dir or --network, not both")
     if model_dir is None:
-        run = shipped_dir(config)
+        name = network or DEFAULT_SHIPPED
+        run = shipped_dir(name)
         if not (run / MODEL_FILE).is_file():
+            available = shipped_networks()
             raise RunError(
-                f"no network is shipped with this package yet (looked for {run / MODEL_FILE}); "
-                f"train one with lens-fit and pass --model_dir RUN")
-        return run, f"the shipped {config} network at {run}"
+                f"no network {name!r} is shipped with this package (looked for {run / MODEL_FILE}; "
+                f"shipped: {', '.join(available) if available else 'none'}); train one with "
+                f"lens-fit and pass --model_dir RUN")
+        return run, f"the shipped {name} network at {run}"
     run = Path(model_dir)
     if not run.is_dir():
         raise RunError(f"--model_dir {run}: no such folder")
     if not (run / MODEL_FILE).is_file():
         raise RunError(f"--model_dir {run}: no {MODEL_FILE} in it (is it a lens-fit run folder?)")
     return run, str(run)
+
+
+def network_summary(name: str) -> dict:
+    """Returns what `lens-predict --list` shows of shipped network `name`: {name, config, model,
+    epochs, split, n, accuracy, roc_auc, macro_only} (None where its metrics.json lacks them)."""
+    run = shipped_dir(name)
+    try:
+        metrics = json.loads((run / "metrics.json").read_text())
+    except (OSError, ValueError):
+        metrics = {}
+    try:
+        args = json.loads((run / RUN_FILE).read_text()).get("args", {})
+    except (OSError, ValueError, AttributeError):
+        args = {}
+    return {"name": name, "config": run_config(run), "model": args.get("model"),
+            "split": metrics.get("split"), "n": metrics.get("n"),
+            "accuracy": metrics.get("accuracy"), "roc_auc": metrics.get("roc_auc"),
+            "macro_only": (metrics.get("macro_only") or {}).get("accuracy")}
 
 
 def run_config(run: Path) -> str | None:
