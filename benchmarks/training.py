@@ -1,6 +1,7 @@
 """Training throughput (images/s) of a model on 1 and 2 replicas, beside the input pipeline's own.
 
     python benchmarks/training.py --config single_p01 --data_dir DIR [--replicas 1 2]
+        [--variants plain xla mixed xla_mixed]
 
 Each replica count runs in a fresh process (logical CPU devices must be set before TensorFlow
 starts). On a machine with GPUs, R replicas are the first R GPUs; without, R logical CPUs
@@ -11,6 +12,8 @@ starts). On a machine with GPUs, R replicas are the first R GPUs; without, R log
               from the in-memory cache), epochs back to back after a first one that fills the
               cache; the first epoch (read and decode the TFDS files) is shown apart;
   * ratio:    pipeline / train, which must be >= 3 for the pipeline never to starve training.
+Variants of the training step: `plain` (Keras' default, no XLA on CPU), `xla` (jit_compile=True),
+`mixed` (the mixed_float16 policy, for GPUs), `xla_mixed` (both).
 """
 from __future__ import annotations
 
@@ -27,6 +30,7 @@ os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 _HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path[:] = [p for p in sys.path if os.path.abspath(p or os.curdir) != _HERE]
 MIN_RATIO = 3.0
+VARIANTS = ("plain", "xla", "mixed", "xla_mixed")
 
 
 def make_parser() -> argparse.ArgumentParser:
@@ -39,7 +43,10 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--batch_size", type=int, default=64, help="per replica")
     p.add_argument("--steps", type=int, default=40, help="timed training steps")
     p.add_argument("--pipeline_images", type=int, default=20000, help="images timed from the pipeline")
+    p.add_argument("--variants", nargs="+", default=["plain"], choices=VARIANTS,
+                   help="training-step variants, each timed in its own process")
     p.add_argument("--worker", type=int, default=None, help=argparse.SUPPRESS)
+    p.add_argument("--variant", default="plain", choices=VARIANTS, help=argparse.SUPPRESS)
     return p
 
 
@@ -87,8 +94,10 @@ def train_rate(args, strategy, global_batch: int) -> float:
     reps = -(-global_batch // int(images.shape[0]))  # a tiny split still fills a global batch
     ds = tf.data.Dataset.from_tensor_slices((tf.tile(images, [reps, 1, 1, 1]), tf.tile(labels, [reps])))
     ds = ds.repeat().batch(global_batch, drop_remainder=True).prefetch(tf.data.AUTOTUNE)
+    if "mixed" in args.variant:
+        keras.mixed_precision.set_global_policy("mixed_float16")
     with strategy.scope():
-        model = fit.compile_model(args.model, 1e-3)
+        model = fit.compile_model(args.model, 1e-3, jit_compile="xla" in args.variant)
 
     class Timer(keras.callbacks.Callback):
         def on_epoch_begin(self, epoch, logs=None):
@@ -114,7 +123,7 @@ def worker(args) -> None:
     import tensorflow as tf
 
     device = "GPU" if tf.config.list_physical_devices("GPU") else "CPU"
-    print("RESULT " + json.dumps({"replicas": replicas, "device": device,
+    print("RESULT " + json.dumps({"replicas": replicas, "device": device, "variant": args.variant,
                                   "global_batch": global_batch, "train": train,
                                   "pipeline": pipeline, "first_epoch": first_epoch}), flush=True)
 
@@ -127,11 +136,12 @@ def main(argv=None) -> int:
         return 0
     print(f"config {args.config}, model {args.model}, {args.batch_size} images per replica, "
           f"{os.cpu_count()} CPU cores")
-    print(f"{'replicas':>8} {'device':>6} {'batch':>6} {'train img/s':>12} {'pipeline img/s':>15} "
-          f"{'ratio':>6} {'pipeline 1st epoch img/s':>25}")
+    print(f"{'replicas':>8} {'device':>6} {'variant':>9} {'batch':>6} {'train img/s':>12} "
+          f"{'pipeline img/s':>15} {'ratio':>6} {'pipeline 1st epoch img/s':>25}")
     ok = True
-    for replicas in args.replicas:
+    for replicas, variant in [(r, v) for r in args.replicas for v in args.variants]:
         cmd = [sys.executable, os.path.abspath(__file__), "--worker", str(replicas),
+               "--variant", variant,
                "--config", args.config, "--data_dir", args.data_dir, "--model", args.model,
                "--batch_size", str(args.batch_size), "--steps", str(args.steps),
                "--pipeline_images", str(args.pipeline_images)]
@@ -144,7 +154,7 @@ def main(argv=None) -> int:
         r = json.loads(lines[-1][len("RESULT "):])
         ratio = r["pipeline"] / r["train"]
         ok &= ratio >= MIN_RATIO
-        print(f"{r['replicas']:>8} {r['device']:>6} {r['global_batch']:>6} {r['train']:>12.0f} "
+        print(f"{r['replicas']:>8} {r['device']:>6} {r['variant']:>9} {r['global_batch']:>6} {r['train']:>12.0f} "
               f"{r['pipeline']:>15.0f} {ratio:>6.1f} {r['first_epoch']:>25.0f}", flush=True)
     print(f"pipeline >= {MIN_RATIO:g}x training throughput: {'yes' if ok else 'NO'}")
     return 0 if ok else 1
