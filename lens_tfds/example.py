@@ -46,6 +46,97 @@ def subhalo_lens_params(config: VariantConfig, mass, x, y) -> dict:
             "mass": np.asarray(mass, np.float64)}
 
 
+def _draw_macro_and_source(rng: np.random.Generator, config: VariantConfig):
+    """One macro model and source, every value rounded to float32, and their macro-only twin.
+
+    Returns (lens: SIE keys, arcsec; src: Sersic clump arrays, see `lens_tfds.source`; twin: the
+    noiseless (n, n) image without subhalos, counts/s per pixel).
+    """
+    lens = _f32(macro.draw_macro(rng, config))
+    src = _f32(source.draw_source(rng, config))
+    return lens, src, render.render(config, lens, None, src)
+
+
+def _position(rng: np.random.Generator, config: VariantConfig, lens: dict, twin: np.ndarray):
+    """Where the most massive subhalo goes, (x, y) arcsec, on a bright arc near the ring; None if
+    no pixel allows it. (0.0, 0.0), unused, for the population placed anywhere."""
+    if config.population == "anywhere":
+        return 0.0, 0.0
+    return placement.place_most_massive(rng, config, lens, twin)
+
+
+def _place_subhalos(rng: np.random.Generator, config: VariantConfig, lens: dict, twin: np.ndarray,
+                    pos: tuple[float, float], masses: np.ndarray, theta_twin: float, rejected: dict):
+    """A subhalo catalog about a drawn macro model, with the mass sheet and Einstein radius it gives.
+
+    The most massive subhalo (masses[0], M_sun) sits at `pos` (arcsec) unless the population is
+    placed anywhere; the others are uniform over the field. A catalog whose effective Einstein
+    radius is not within a pixel of the twin's `theta_twin` (arcsec) is counted in
+    rejected["einstein_radius"] and drawn again, from a new position, up to MAX_POSITION_TRIES
+    times. Returns (subs as `subhalo_lens_params` gives, kappa_sheet, theta_E_eff in arcsec), or
+    None if every try failed.
+    """
+    constrained = config.population != "anywhere"
+    for attempt in range(MAX_POSITION_TRIES):
+        if attempt:
+            pos = _position(rng, config, lens, twin)
+        x, y = population.uniform_positions(rng, len(masses), config.fov)
+        if constrained:
+            x[0], y[0] = pos
+        x, y = x.astype(np.float32).astype(np.float64), y.astype(np.float32).astype(np.float64)
+        subs = subhalo_lens_params(config, masses, x, y)
+        deflector = render.subhalo_field(config, subs)  # the subhalos as the renderer deflects
+        kappa_sheet = float(np.float32(-sheet.mean_subhalo_convergence(deflector, config.fov)))
+        theta_sub = sheet.einstein_radius_near(dict(lens, kappa_sheet=kappa_sheet), deflector, theta_twin,
+                                               config.pixel_scale)
+        if np.isfinite(theta_sub):
+            return subs, kappa_sheet, theta_sub
+        rejected["einstein_radius"] += 1
+    return None
+
+
+def _draw_lens(rng: np.random.Generator, config: VariantConfig, seed: int, m_high: float, rejected: dict):
+    """Macro model, source and (for m_high > 0, the substructure class) subhalos, redrawn until
+    the subhalo position and the Einstein radius constraints hold; redraws of the macro model and
+    source are counted in rejected["macro_source"].
+
+    Returns (lens with `kappa_sheet` and `theta_E_eff` (arcsec), src, twin (counts/s per pixel),
+    subs or None, masses (M_sun, empty for macro-only)). Raises RuntimeError after
+    MAX_MACRO_TRIES macro models.
+    """
+    for _ in range(MAX_MACRO_TRIES):
+        lens, src, twin = _draw_macro_and_source(rng, config)
+        pos = _position(rng, config, lens, twin)
+        if pos is None:  # no allowed position: redraw macro and source, for both classes
+            rejected["macro_source"] += 1
+            continue
+        theta_twin = sheet.effective_einstein_radius(lens, None)
+        if not m_high:
+            return dict(lens, kappa_sheet=0.0, theta_E_eff=theta_twin), src, twin, None, np.zeros(0)
+        masses = np.asarray(population.draw_masses(rng, config, m_high), np.float32).astype(np.float64)
+        placed = _place_subhalos(rng, config, lens, twin, pos, masses, theta_twin, rejected)
+        if placed is not None:
+            subs, kappa_sheet, theta_sub = placed
+            return dict(lens, kappa_sheet=kappa_sheet, theta_E_eff=theta_sub), src, twin, subs, masses
+        rejected["macro_source"] += 1  # no catalog kept the Einstein radius: a new macro model
+    raise RuntimeError(f"{config.name} seed {seed}: no valid macro model in {MAX_MACRO_TRIES} tries")
+
+
+def _render_pair(noise_rng: np.random.Generator, config: VariantConfig, lens: dict, subs: dict | None,
+                 src: dict, twin: np.ndarray) -> tuple[np.ndarray, float, float]:
+    """The observed image of the lens, and how far its noiseless image lies from the twin's.
+
+    Returns (observed: (n, n) counts/s per pixel, with noise; sigma: the Gaussian noise level,
+    counts/s; delta_chi2: the ideal observer's chi^2 between image and twin, 0 without subhalos).
+    """
+    image = twin if subs is None else render.render(config, lens, subs, src)
+    sigma = noise.gaussian_sigma(config, lens, image)
+    observed = noise.observe(noise_rng, config, image, sigma)
+    if subs is None:
+        return observed, sigma, 0.0
+    return observed, sigma, float(np.sum((image - twin) ** 2 / noise.variance(config, image, sigma)))
+
+
 def generate_from_seed(config: VariantConfig, seed: int) -> dict:
     """The example of `config` with this seed: the feature dict the builder writes."""
     seed = int(seed)
@@ -54,47 +145,8 @@ def generate_from_seed(config: VariantConfig, seed: int) -> dict:
     m_host = population.host_mass(config)
     m_high = population.draw_m_high(rng, config, half) if label else 0.0
     rejected = {k: 0 for k in REJECTION_KEYS}
-    constrained = config.population != "anywhere"
-    subs, masses, pos = None, np.zeros(0), (0.0, 0.0)
-    for _ in range(MAX_MACRO_TRIES):
-        lens = _f32(macro.draw_macro(rng, config))
-        src = _f32(source.draw_source(rng, config))
-        twin = render.render(config, lens, None, src)
-        pos = placement.place_most_massive(rng, config, lens, twin) if constrained else (0.0, 0.0)
-        if pos is None:  # no allowed position: redraw macro and source, for both classes
-            rejected["macro_source"] += 1
-            continue
-        theta_twin = sheet.effective_einstein_radius(lens, None)
-        if not label:
-            lens["kappa_sheet"], lens["theta_E_eff"] = 0.0, theta_twin
-            break
-        masses = np.asarray(population.draw_masses(rng, config, m_high), np.float32).astype(np.float64)
-        for attempt in range(MAX_POSITION_TRIES):
-            if attempt:
-                pos = placement.place_most_massive(rng, config, lens, twin) if constrained else None
-            x, y = population.uniform_positions(rng, len(masses), config.fov)
-            if constrained:
-                x[0], y[0] = pos
-            x, y = x.astype(np.float32).astype(np.float64), y.astype(np.float32).astype(np.float64)
-            subs = subhalo_lens_params(config, masses, x, y)
-            deflector = render.subhalo_field(config, subs)  # the subhalos as the renderer deflects
-            lens["kappa_sheet"] = float(np.float32(-sheet.mean_subhalo_convergence(deflector, config.fov)))
-            theta_sub = sheet.einstein_radius_near(lens, deflector, theta_twin, config.pixel_scale)
-            if np.isfinite(theta_sub):
-                lens["theta_E_eff"] = theta_sub
-                break
-            rejected["einstein_radius"] += 1
-        else:
-            rejected["macro_source"] += 1
-            continue
-        break
-    else:
-        raise RuntimeError(f"{config.name} seed {seed}: no valid macro model in {MAX_MACRO_TRIES} tries")
-
-    image = render.render(config, lens, subs, src) if label else twin
-    sigma = noise.gaussian_sigma(config, lens, image)
-    observed = noise.observe(noise_rng, config, image, sigma)
-    delta_chi2 = float(np.sum((image - twin) ** 2 / noise.variance(config, image, sigma))) if label else 0.0
+    lens, src, twin, subs, masses = _draw_lens(rng, config, seed, m_high, rejected)
+    observed, sigma, delta_chi2 = _render_pair(noise_rng, config, lens, subs, src, twin)
     lens["M_host"] = m_host
     catalog = {"mass": masses, "x": subs["x"] if label else np.zeros(0), "y": subs["y"] if label else np.zeros(0)}
     f32 = np.float32
