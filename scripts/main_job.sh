@@ -23,7 +23,7 @@ echo "== evaluating on the test split into $work/eval"
 lens-evaluate --config nsub_p01 --data_dir "$work/data" --model_dir "$work/run" --split test --out "$work/eval"
 echo "== evaluating the shipped nsub_p01 network on the same test split into $work/eval_shipped"
 lens-evaluate --config nsub_p01 --data_dir "$work/data" --split test --out "$work/eval_shipped"
-lens-evaluate --compare "$work/eval/metrics.json" "$work/eval_shipped/metrics.json" \
+lens-evaluate compare "$work/eval/metrics.json" "$work/eval_shipped/metrics.json" \
   --labels "this run ($epochs epochs, $n images)" "shipped (full size)" --out "$work/figures/compare.png"
 echo "== done: figures in $work/figures (compare.png: this run beside the shipped network),"
 echo "   TensorBoard logs in $work/run/logs, metrics in $work/eval and $work/eval_shipped"

@@ -37,9 +37,9 @@ for c in nsub_p01 nsub_p33 single_p10_l010 anywhere_p01; do
   echo "== $c: evaluate"
   lens-evaluate --config "$c" --data_dir "$work/data" --model_dir "$work/runs/$c" --split test --out "$work/eval/$c"
 done
-lens-evaluate --compare "$work/eval/nsub_p01/metrics.json" "$work/eval/nsub_p33/metrics.json" \
+lens-evaluate compare "$work/eval/nsub_p01/metrics.json" "$work/eval/nsub_p33/metrics.json" \
   --labels "nsub 1%" "nsub 33%" --out "$work/eval/noise_levels.png"
-lens-evaluate --compare "$work/eval/nsub_p01/metrics.json" "$work/eval/single_p10_l010/metrics.json" \
+lens-evaluate compare "$work/eval/nsub_p01/metrics.json" "$work/eval/single_p10_l010/metrics.json" \
   "$work/eval/anywhere_p01/metrics.json" --labels "nsub 1%" "single 10%, L = 0.1\"" "anywhere (null)" \
   --out "$work/eval/populations.png"
 echo "== done: metrics in $work/eval/*/metrics.json"

@@ -131,7 +131,7 @@ def _load(data_dir, split):
     return {k: np.stack([e[k] for e in exs]) for k in ("image", "label", "m_high", "delta_chi2")}
 
 
-def test_lens_evaluate_writes_metrics_schema_plots_and_calibration(data_dir, tmp_path):
+def test_lens_evaluate_writes_metrics_schema_plots_and_calibration(data_dir, tmp_path, capsys):
     run = tmp_path / "run"
     model = _save_run(run, kernel_scale=50.0)  # logits of order 100: deliberately over-confident
     out = tmp_path / "eval"
@@ -192,11 +192,16 @@ def test_lens_evaluate_writes_metrics_schema_plots_and_calibration(data_dir, tmp
     assert refitted["temperature"] == pytest.approx(stored["temperature"])
     assert refitted["model_sha256"] == runs.model_digest(run)
 
-    # --compare overlays both on one figure.
+    # `compare` overlays both on one figure, in the --out folder or at a .png path; the old
+    # --compare spelling still works and says it is deprecated.
+    both = [str(out / "metrics.json"), str(out2 / "metrics.json"), "--labels", "first", "second"]
+    capsys.readouterr()
+    assert evaluate.main(["compare", *both, "--out", str(tmp_path / "figs")]) == 0
+    assert (tmp_path / "figs" / evaluate.COMPARE_FILE).read_bytes()[:4] == b"\x89PNG"
     fig = tmp_path / "cmp" / "fig.png"
-    assert evaluate.main(["--compare", str(out / "metrics.json"), str(out2 / "metrics.json"),
-                          "--labels", "first", "second", "--out", str(fig)]) == 0
+    assert evaluate.main(["--compare", *both, "--out", str(fig)]) == 0
     assert fig.read_bytes()[:4] == b"\x89PNG"
+    assert "--compare is deprecated; use: lens-evaluate compare" in capsys.readouterr().err
 
 
 def test_lens_evaluate_errors_are_one_clear_line(data_dir, tmp_path, capsys, monkeypatch):
@@ -208,18 +213,18 @@ def test_lens_evaluate_errors_are_one_clear_line(data_dir, tmp_path, capsys, mon
     assert evaluate.main(["--model_dir", str(run), "--data_dir", data_dir, "--config", "nsub_p33",
                           "--out", str(tmp_path / "e")]) == 2
     err = capsys.readouterr().err
-    assert "substructure/nsub_p33 is not built" in err and "tfds build" in err
+    assert "config 'nsub_p33' is not built" in err and "tfds build" in err
     assert "Traceback" not in err
 
     bad = tmp_path / "bad.json"
     bad.write_text("{}")
-    assert evaluate.main(["--compare", str(bad), "--out", str(tmp_path / "f.png")]) == 2
+    assert evaluate.main(["compare", str(bad), "--out", str(tmp_path / "f.png")]) == 2
     assert "not a lens-evaluate metrics.json" in capsys.readouterr().err
 
     # Without --model_dir and nothing shipped: say so, and do not evaluate anything.
     monkeypatch.setattr(runs, "shipped_dir", lambda config=runs.DEFAULT_SHIPPED: tmp_path / "none")
     assert evaluate.main(["--data_dir", data_dir]) == 2
-    assert "no network is shipped" in capsys.readouterr().err
+    assert "no network 'nsub_p01' is shipped" in capsys.readouterr().err
 
 
 def test_run_config_reads_both_run_json_layouts(tmp_path):

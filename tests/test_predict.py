@@ -156,7 +156,7 @@ def test_shipped_network_is_used_when_present_and_its_absence_is_an_error(
 
     assert predict.main([str(tmp_path / "x.npy")]) == predict.EXIT_NO_NETWORK
     captured = capsys.readouterr()
-    assert "no network is shipped with this package yet" in captured.err
+    assert "no network 'nsub_p01' is shipped with this package" in captured.err and "shipped: none" in captured.err
     assert captured.out == ""
 
     shutil.copytree(run_dir, shipped / "nsub_p01")

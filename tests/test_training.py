@@ -329,6 +329,10 @@ def test_missing_data_unbuilt_config_and_unknown_model_are_refused(data_dir, tmp
     argv = ["--config", "nsub_p01", "--data_dir", data_dir, "--out", str(tmp_path / "b")]
     err = run_main_expecting_error(argv, capsys)
     assert "'nsub_p01' is not built" in err and "tfds build" in err and err.count("\n") == 1
+    argv = ["--config", "nope", "--data_dir", data_dir, "--out", str(tmp_path / "b")]
+    err = run_main_expecting_error(argv, capsys)
+    assert err.startswith("lens-fit: error: unknown config 'nope'; the configs are: single_p01, ")
+    assert "nsub_p33" in err and "tfds build" not in err
     err = run_main_expecting_error(fit_argv(data_dir, tmp_path / "c", "--model", "vgg"), capsys)
     assert "unknown model 'vgg'" in err and "paper_cnn" in err
     assert not (tmp_path / "c").exists()

@@ -45,6 +45,18 @@ def built_configs(data_dir: str) -> list[str]:
                   if tf.io.gfile.glob(os.path.join(root, c.rstrip("/"), "*", "dataset_info.json")))
 
 
+def known_configs() -> list[str]:
+    """Returns the config names the simulator defines (lens_tfds.CONFIGS), or [] without it.
+
+    Only error paths call this: importing the simulator takes seconds, and training needs none.
+    """
+    try:
+        from lens_tfds.config import CONFIGS
+    except ImportError:
+        return []
+    return list(CONFIGS)
+
+
 def check_built(config_name: str, data_dir: str | None) -> tfds.core.DatasetBuilder:
     """Returns the TFDS builder of a prepared `substructure/config_name` in data_dir (None: TFDS's
     default folder).
@@ -62,6 +74,9 @@ def check_built(config_name: str, data_dir: str | None) -> tfds.core.DatasetBuil
     except (tfds.core.registered.DatasetNotFoundError, ValueError, FileNotFoundError):
         prepared = False
     if not prepared:
+        known = known_configs()
+        if known and config_name not in known:
+            raise DataError(f"unknown config {config_name!r}; the configs are: {', '.join(known)}")
         built = built_configs(data_dir)
         raise DataError(
             f"config {config_name!r} is not built in {data_dir!r} (built there: "

@@ -1,13 +1,15 @@
 """lens-evaluate: the paper's sensitivity curves (Fig. 4) and a calibration report for one network.
 
     lens-evaluate [--model_dir RUN] [--config C] --data_dir D [--split test] [--out eval/C]
-    lens-evaluate --compare eval/a/metrics.json eval/b/metrics.json [--labels a b] --out fig.png
+    lens-evaluate compare eval/a/metrics.json eval/b/metrics.json [--labels a b] --out FIGURES
 
 The first form classifies a split of the `substructure/<config>` dataset and writes into --out
 `metrics.json`, `accuracy.png` (accuracy per m_high bin and per delta_chi2 bin, macro-only beside)
 and `reliability.png`. If `RUN/calibration.json` is missing it first fits a temperature on the
 validation split of the run's own config and writes that file. The second form draws several
-metrics.json files on one figure, as the paper's panels compare noise levels.
+metrics.json files on one figure, FIGURES/compare.png (a path ending in .png is that file), as
+the paper's panels compare noise levels. The old spelling `--compare` still works, with a
+deprecation message, for one release.
 
 metrics.json: "config", "split", "model_dir", "trained_on", "threshold", "n", "accuracy",
 "roc_auc", "macro_only" {n, k, accuracy, ci}, "substructure_bins" [{m_low, m_high, n, k,
@@ -31,7 +33,7 @@ import numpy as np
 from scipy import stats
 
 from training import calibration, runs
-from training.cli import positive_int
+from training.cli import fail, positive_int
 
 MASS_EDGES = (1e8, 5e8, 1e9, 5e9, 1e10, 5e10, 1e11)  # M_sun, the paper's Fig. 4 bins
 DELTA_CHI2_EDGES = (0.0, 1.0, 4.0, 9.0, 25.0, 100.0, 400.0, math.inf)
@@ -459,8 +461,8 @@ def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="lens-evaluate",
         description="Accuracy per m_high bin (the paper's Fig. 4), per ideal-observer delta_chi2 "
-                    "bin, ROC AUC and calibration of a trained network on a dataset split; or, "
-                    "with --compare, several such evaluations on one figure.")
+                    "bin, ROC AUC and calibration of a trained network on a dataset split. "
+                    "`lens-evaluate compare --help`: several such evaluations on one figure.")
     parser.add_argument("--model_dir", default=None, help="lens-fit run folder")
     parser.add_argument("--network", default=None, metavar="NAME",
                         help="a network shipped with the package (lens-predict --list); default: "
@@ -470,41 +472,76 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--data_dir", default=None, help="TFDS data folder (default: TFDS's own)")
     parser.add_argument("--split", default="test", help="split to evaluate (default: test)")
     parser.add_argument("--out", default=None,
-                        help="output folder (default eval/<config>); with --compare, the PNG file")
+                        help="output folder (default eval/<config>)")
     parser.add_argument("--threshold", type=float, default=THRESHOLD,
                         help="decision threshold on p_substructure (default 0.5, as the paper)")
     parser.add_argument("--batch_size", type=positive_int, default=256)
     parser.add_argument("--refit_calibration", action="store_true",
                         help="fit the temperature again even if RUN/calibration.json exists")
     parser.add_argument("--compare", nargs="+", metavar="METRICS_JSON", default=None,
-                        help="draw these metrics.json files on one figure written to --out")
-    parser.add_argument("--labels", nargs="+", default=None,
-                        help="legend labels for --compare (default: each file's config)")
+                        help="deprecated: use `lens-evaluate compare`")
+    parser.add_argument("--labels", nargs="+", default=None, help="deprecated, with --compare")
     return parser
+
+
+COMPARE_FILE = "compare.png"
+
+
+def _compare_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="lens-evaluate compare",
+        description="Several lens-evaluate results (metrics.json files) on one figure.")
+    parser.add_argument("metrics", nargs="+", metavar="METRICS_JSON")
+    parser.add_argument("--labels", nargs="+", default=None,
+                        help="legend labels (default: each file's config)")
+    parser.add_argument("--out", required=True, metavar="DIR",
+                        help=f"folder for {COMPARE_FILE} (a path ending in .png is that file)")
+    return parser
+
+
+def compare_path(out: str) -> Path:
+    """Returns the PNG that `compare --out OUT` names: OUT if it ends in .png, else OUT/compare.png."""
+    out = Path(out)
+    return out if out.suffix.lower() == ".png" else out / COMPARE_FILE
+
+
+def _run_compare(metrics, labels, out) -> int:
+    path = compare_path(out)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    compare(metrics, labels, path)
+    print(f"lens-evaluate: wrote {path}", file=sys.stderr)
+    return 0
 
 
 def main(argv=None) -> int:
     """Run lens-evaluate on `argv` (default sys.argv[1:]); returns the exit status."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["compare"]:
+        args = _compare_parser().parse_args(argv[1:])
+        try:
+            return _run_compare(args.metrics, args.labels, args.out)
+        except EvaluateError as err:
+            return fail("lens-evaluate", err)
+        except OSError as err:
+            return fail("lens-evaluate", f"cannot write {err.filename}: {err.strerror}")
     parser = _parser()
     args = parser.parse_args(argv)
     try:
         if args.compare:
+            print("lens-evaluate: --compare is deprecated; use: lens-evaluate compare "
+                  "METRICS_JSON ... --out DIR", file=sys.stderr)
             if not args.out:
-                raise EvaluateError("--compare needs --out FIGURE.png")
-            compare(args.compare, args.labels, args.out)
-            print(f"lens-evaluate: wrote {args.out}", file=sys.stderr)
-            return 0
+                raise EvaluateError("compare needs --out DIR")
+            return _run_compare(args.compare, args.labels, args.out)
         if not 0.0 < args.threshold < 1.0:
             raise EvaluateError(f"--threshold {args.threshold} must lie strictly between 0 and 1")
         metrics = evaluate_run(args.model_dir, args.config, args.data_dir, args.split, args.out,
                                args.threshold, args.batch_size, args.refit_calibration,
                                args.network)
     except (runs.RunError, EvaluateError) as err:
-        print(f"lens-evaluate: {err}", file=sys.stderr)
-        return 2
+        return fail("lens-evaluate", err)
     except OSError as err:  # an unwritable --out, a full disk
-        print(f"lens-evaluate: cannot write {err.filename}: {err.strerror}", file=sys.stderr)
-        return 2
+        return fail("lens-evaluate", f"cannot write {err.filename}: {err.strerror}")
     cal = metrics["calibration"]
     print(f"lens-evaluate: {metrics['config']} {metrics['split']}: accuracy "
           f"{_fmt(metrics['accuracy'])}, macro-only {_fmt(metrics['macro_only']['accuracy'])}, "

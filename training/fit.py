@@ -298,7 +298,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         train(args)
     except (UsageError, DataError) as err:
-        return fail("lens-fit", err)
+        raise SystemExit(fail("lens-fit", err)) from None
     return 0
 
 
