@@ -1,5 +1,6 @@
 """`tfds build` end to end: determinism across builds and runners, killed builds, bad input."""
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -42,6 +43,13 @@ def assert_same(a, b):
             np.testing.assert_array_equal(a[key]["subhalos"][name], b[key]["subhalos"][name])
 
 
+def assert_not_loadable(data_dir, config):
+    """tfds.load finds no finished dataset of `config` in `data_dir` (TFDS raises AssertionError)."""
+    where = re.escape(str(data_dir))
+    with pytest.raises(AssertionError, match=f"Dataset substructure: could not find data in {where}"):
+        tfds.load(f"substructure/{config}", data_dir=str(data_dir), split="train", download=False)
+
+
 @pytest.fixture(scope="module")
 def plain(tmp_path_factory):
     d = tmp_path_factory.mktemp("plain")
@@ -80,8 +88,7 @@ def test_killed_build_leaves_nothing_loadable_and_next_build_succeeds(tmp_path):
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
     assert root.exists(), "the build never started"
-    with pytest.raises(Exception):
-        tfds.load("substructure/nsub_p01", data_dir=str(tmp_path), split="train", download=False)
+    assert_not_loadable(tmp_path, "nsub_p01")
     build(tmp_path, config="nsub_p01", n=2)
     assert len(decoded(tmp_path, "nsub_p01")) == 6
 
@@ -115,5 +122,4 @@ def test_a_split_short_of_examples_fails_the_build_and_keeps_nothing(tmp_path, m
     builder = sdb.Builder(config=CONFIG, data_dir=str(tmp_path))
     with pytest.raises(RuntimeError, match="train: 3 written, 4 asked for"):
         builder.download_and_prepare(download_config=tfds.download.DownloadConfig(max_examples_per_split=4))
-    with pytest.raises(Exception):
-        tfds.load(f"substructure/{CONFIG}", data_dir=str(tmp_path), split="train", download=False)
+    assert_not_loadable(tmp_path, CONFIG)
