@@ -1,0 +1,201 @@
+"""The paper's whole study, resumable: build, train and evaluate every config, then draw Fig. 4.
+
+    python scripts/reproduce.py WORK [--configs C ...] [--status] [--build_workers N] [--fit_args "..."]
+
+For each config (default: the paper's 12 and nsub_p01_dim) three steps, each skipped when done:
+- build: WORK/data/substructure/<config>/<version>/ holds a complete, full-size build;
+- fit: WORK/runs/<config>/run.json says "finished" (an interrupted fit resumes);
+- evaluate: WORK/eval/<config>/metrics.json is newer than the run's model.keras.
+Then the comparison figures in WORK/figures. Before each step it prints what is done, what is
+left and the expected time of the rest, from the step times measured in WORK/timings.json (or,
+before any, the defaults below). `--status` prints that and exits.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import shlex
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+PAPER_CONFIGS = ["single_p01", "single_p10", "single_p33", "nsub_p01", "nsub_p10", "nsub_p33",
+                 "fsub_p01", "fsub_p10", "fsub_p33", "single_p10_l005", "single_p10_l010",
+                 "anywhere_p01"]
+CONFIGS = PAPER_CONFIGS + ["nsub_p01_dim"]
+VERSION = "2.0.0"  # the builder's; a build of another version is rebuilt
+TRAIN_EXAMPLES = 80_000
+EPOCHS = 130  # lens-fit's default schedule: 100 + up to 30
+# Step times before any are measured in WORK: on the project's 2-core VM (2026-12-16) a full
+# build took 23.5 min (docs/RESULTS.md) and lens-fit's 80,000-image epochs about 130 s
+# (1 replica, batch 64, d4). An evaluation of a 10,000-image test split takes about a minute.
+DEFAULT_SECONDS = {"build": 23.5 * 60, "epoch": 130.0, "evaluate": 90.0}
+# The paper's Fig. 4 panels, and the axes beyond it.
+FIGURES = {
+    "single_noise": (["single_p01", "single_p10", "single_p33"], ["1%", "10%", "33%"]),
+    "nsub_noise": (["nsub_p01", "nsub_p10", "nsub_p33"], ["1%", "10%", "33%"]),
+    "fsub_noise": (["fsub_p01", "fsub_p10", "fsub_p33"], ["1%", "10%", "33%"]),
+    "single_correlation": (["single_p10", "single_p10_l005", "single_p10_l010"],
+                           ["L = 0", 'L = 0.05"', 'L = 0.1"']),
+    "null_test": (["nsub_p01", "anywhere_p01"], ["nsub 1%", "anywhere 1% (null)"]),
+    "brightness": (["nsub_p01", "nsub_p01_dim"], ["amp 1 per pixel", "amp 1 per arcsec^2"]),
+}
+
+
+class Study:
+    """The files of a study in WORK, and what they say is done."""
+
+    def __init__(self, work: Path):
+        self.work = work
+        self.data = work / "data"
+        self.timings_path = work / "timings.json"
+
+    def build_done(self, config: str) -> bool:
+        info = self.data / "substructure" / config / VERSION / "dataset_info.json"
+        try:
+            splits = {s["name"]: sum(int(n) for n in s.get("shardLengths", []))
+                      for s in json.loads(info.read_text())["splits"]}
+        except (OSError, ValueError, KeyError):
+            return False
+        return splits.get("train", 0) >= TRAIN_EXAMPLES
+
+    def run(self, config: str) -> Path:
+        return self.work / "runs" / config
+
+    def epochs_done(self, config: str) -> int:
+        try:
+            with open(self.run(config) / "metrics.csv", newline="") as f:
+                return sum(1 for _ in csv.DictReader(f))
+        except OSError:
+            return 0
+
+    def fit_done(self, config: str) -> bool:
+        try:
+            return json.loads((self.run(config) / "run.json").read_text()).get("status") == "finished"
+        except (OSError, ValueError):
+            return False
+
+    def metrics(self, config: str) -> Path:
+        return self.work / "eval" / config / "metrics.json"
+
+    def evaluate_done(self, config: str) -> bool:
+        model = self.run(config) / "model.keras"
+        return (self.metrics(config).is_file() and model.is_file()
+                and self.metrics(config).stat().st_mtime >= model.stat().st_mtime)
+
+    def timings(self) -> dict:
+        try:
+            return {**DEFAULT_SECONDS, **json.loads(self.timings_path.read_text())}
+        except (OSError, ValueError):
+            return dict(DEFAULT_SECONDS)
+
+    def record(self, step: str, seconds: float) -> None:
+        """Keeps the latest measured time of a step (per epoch for fits)."""
+        measured = {}
+        if self.timings_path.is_file():
+            measured = json.loads(self.timings_path.read_text())
+        measured[step] = seconds
+        self.timings_path.write_text(json.dumps(measured, indent=2))
+
+    def left(self, configs: list[str]) -> list[tuple[str, str, float]]:
+        """Returns the steps not done as (config, step, expected seconds)."""
+        t = self.timings()
+        steps = []
+        for c in configs:
+            if not self.build_done(c):
+                steps.append((c, "build", t["build"]))
+            if not self.fit_done(c):
+                steps.append((c, "fit", max(EPOCHS - self.epochs_done(c), 0) * t["epoch"]))
+            if not self.evaluate_done(c):
+                steps.append((c, "evaluate", t["evaluate"]))
+        return steps
+
+
+def hours(seconds: float) -> str:
+    return f"{seconds / 3600:.1f} h" if seconds >= 3600 else f"{seconds / 60:.0f} min"
+
+
+def report(study: Study, configs: list[str]) -> list[tuple[str, str, float]]:
+    """Prints one line per config (done / left per step) and the expected time left; returns
+    the steps left."""
+    left = study.left(configs)
+    pending = {(c, s) for c, s, _ in left}
+    for c in configs:
+        marks = []
+        for step in ("build", "fit", "evaluate"):
+            if (c, step) not in pending:
+                marks.append(f"{step} done")
+            elif step == "fit" and study.epochs_done(c):
+                marks.append(f"fit {study.epochs_done(c)}/{EPOCHS} epochs")
+            else:
+                marks.append(f"{step} left")
+        print(f"  {c:<16} " + ", ".join(marks))
+    total = sum(s for _, _, s in left)
+    print(f"  {len(left)} step(s) left, about {hours(total)}" if left else "  everything is done",
+          flush=True)
+    return left
+
+
+def run_logged(cmd: list[str], log: Path) -> None:
+    """Runs cmd with its output in `log`; raises SystemExit naming the log if it fails."""
+    log.parent.mkdir(parents=True, exist_ok=True)
+    print("  $ " + shlex.join(cmd), flush=True)
+    with open(log, "a") as f:
+        code = subprocess.call(cmd, stdout=f, stderr=subprocess.STDOUT)
+    if code:
+        raise SystemExit(f"reproduce: failed ({code}): {shlex.join(cmd)}; see {log}")
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("work", type=Path)
+    p.add_argument("--configs", nargs="+", default=CONFIGS, choices=CONFIGS)
+    p.add_argument("--status", action="store_true", help="print what is done and left, and exit")
+    p.add_argument("--build_workers", type=int, default=2)
+    p.add_argument("--fit_args", default="", help="extra lens-fit arguments, e.g. '--cpu_replicas 2'")
+    args = p.parse_args(argv)
+    study = Study(args.work)
+    logs = args.work / "logs"
+    print(f"study in {args.work}:")
+    left = report(study, args.configs)
+    if args.status:
+        return 0
+    for config, step, _ in left:
+        print(f"== {config}: {step} ({time.strftime('%H:%M:%S')})", flush=True)
+        start = time.time()
+        if step == "build":
+            run_logged(["tfds", "build", "lens_tfds/substructure", "--config", config,
+                        "--data_dir", str(study.data), "--beam_pipeline_options=runner=FnApiRunner,"
+                        f"direct_running_mode=multi_processing,direct_num_workers={args.build_workers}"],
+                       logs / f"build_{config}.log")
+        elif step == "fit":
+            before = study.epochs_done(config)
+            run_logged(["lens-fit", "--config", config, "--data_dir", str(study.data),
+                        "--out", str(study.run(config)), *shlex.split(args.fit_args)],
+                       logs / f"fit_{config}.log")
+            epochs = study.epochs_done(config) - before
+            if epochs:
+                study.record("epoch", (time.time() - start) / epochs)
+            step = None
+        elif step == "evaluate":
+            run_logged(["lens-evaluate", "--model_dir", str(study.run(config)), "--data_dir",
+                        str(study.data), "--split", "test", "--out", str(study.metrics(config).parent)],
+                       logs / f"evaluate_{config}.log")
+        if step:
+            study.record(step, time.time() - start)
+        report(study, args.configs)
+    for name, (configs, labels) in FIGURES.items():
+        figure = args.work / "figures" / f"{name}.png"
+        files = [study.metrics(c) for c in configs]
+        if all(f.is_file() for f in files) and not (
+                figure.is_file() and figure.stat().st_mtime >= max(f.stat().st_mtime for f in files)):
+            run_logged(["lens-evaluate", "compare", *map(str, files), "--labels", *labels,
+                        "--out", str(figure)], logs / "figures.log")
+    print(f"figures in {args.work / 'figures'}; metrics in {args.work / 'eval'}/*/metrics.json")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

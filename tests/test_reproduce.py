@@ -1,0 +1,75 @@
+"""scripts/reproduce.sh: what a study folder says is done, what is left, and skipping done work."""
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "scripts"))
+import reproduce  # noqa: E402
+
+
+def fake_done(work: Path, config: str, train=80_000, epochs=3) -> None:
+    """Writes the files that a finished build, fit and evaluation of `config` leave."""
+    info = work / "data" / "substructure" / config / reproduce.VERSION / "dataset_info.json"
+    info.parent.mkdir(parents=True)
+    info.write_text(json.dumps({"splits": [{"name": "train", "shardLengths": [str(train // 2)] * 2},
+                                           {"name": "test", "shardLengths": ["10000"]}]}))
+    run = work / "runs" / config
+    run.mkdir(parents=True)
+    (run / "run.json").write_text(json.dumps({"status": "finished"}))
+    (run / "metrics.csv").write_text("epoch,loss\n" + "".join(f"{e},1.0\n" for e in range(epochs)))
+    (run / "model.keras").write_bytes(b"model")
+    metrics = work / "eval" / config / "metrics.json"
+    metrics.parent.mkdir(parents=True)
+    metrics.write_text("{}")
+    later = time.time() + 5
+    os.utime(metrics, (later, later))
+
+
+def test_a_finished_study_is_reported_done_and_nothing_runs(tmp_path):
+    for c in reproduce.CONFIGS:
+        fake_done(tmp_path, c)
+    figures = tmp_path / "figures"
+    figures.mkdir()
+    later = time.time() + 10
+    for name in reproduce.FIGURES:
+        (figures / f"{name}.png").write_bytes(b"png")
+        os.utime(figures / f"{name}.png", (later, later))
+    start = time.time()
+    result = subprocess.run(["bash", str(ROOT / "scripts" / "reproduce.sh"), str(tmp_path)],
+                            capture_output=True, text=True, timeout=60)
+    assert result.returncode == 0, result.stderr
+    assert time.time() - start < 60
+    assert "everything is done" in result.stdout and "$ " not in result.stdout  # ran nothing
+    assert result.stdout.count("build done, fit done, evaluate done") == len(reproduce.CONFIGS)
+
+
+def test_what_is_left_and_its_expected_time(tmp_path):
+    fake_done(tmp_path, "nsub_p01")
+    fake_done(tmp_path, "nsub_p33", train=1_000)  # a --max_examples_per_split build: not done
+    run = tmp_path / "runs" / "nsub_p33"
+    (run / "run.json").write_text(json.dumps({"status": "running"}))  # 3 of 130 epochs done
+    (tmp_path / "timings.json").write_text(json.dumps({"build": 600.0, "epoch": 10.0}))
+    study = reproduce.Study(tmp_path)
+    left = study.left(["nsub_p01", "nsub_p33", "single_p01"])
+    assert [(c, s) for c, s, _ in left] == [
+        ("nsub_p33", "build"), ("nsub_p33", "fit"),
+        ("single_p01", "build"), ("single_p01", "fit"), ("single_p01", "evaluate")]
+    seconds = dict(((c, s), t) for c, s, t in left)
+    assert seconds[("nsub_p33", "fit")] == (reproduce.EPOCHS - 3) * 10.0
+    assert seconds[("single_p01", "fit")] == reproduce.EPOCHS * 10.0
+    assert seconds[("single_p01", "evaluate")] == reproduce.DEFAULT_SECONDS["evaluate"]
+    # An evaluation older than the model it evaluated is redone.
+    os.utime(tmp_path / "eval" / "nsub_p01" / "metrics.json", (0, 0))
+    assert ("nsub_p01", "evaluate") in [(c, s) for c, s, _ in study.left(["nsub_p01"])]
+
+    result = subprocess.run([sys.executable, str(ROOT / "scripts" / "reproduce.py"), str(tmp_path),
+                             "--configs", "nsub_p01", "nsub_p33", "single_p01", "--status"],
+                            capture_output=True, text=True, timeout=60)
+    assert result.returncode == 0, result.stderr
+    assert "nsub_p33         build left, fit 3/130 epochs, evaluate done" in result.stdout
+    total = 600 + 127 * 10 + 600 + 130 * 10 + reproduce.DEFAULT_SECONDS["evaluate"] * 2
+    assert f"6 step(s) left, about {reproduce.hours(total)}" in result.stdout
