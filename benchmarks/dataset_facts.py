@@ -51,7 +51,8 @@ def report(result: dict) -> str:
     cfg, rows = result["config"], result["rows"]
     sub = [r for r in rows if r["label"]]
     mac = [r for r in rows if not r["label"]]
-    lines = [f"### {cfg.population}, amp {cfg.source_amp:g} per {cfg.source_amp_unit} ({cfg.name}, {len(rows)} examples: {len(mac)} macro-only, {len(sub)} substructure)"]
+    lines = [f"### {cfg.population}, amp {cfg.source_amp:g} per {cfg.source_amp_unit} ({cfg.name}, "
+             f"{len(rows)} examples: {len(mac)} macro-only, {len(sub)} substructure)"]
     lines.append(f"- n_sub (16/50/84%): {percentiles([r['n_sub'] for r in sub])}; range {min(r['n_sub'] for r in sub)}"
                  f" - {max(r['n_sub'] for r in sub)}")
     lines.append(f"- f_sub (16/50/84%): {percentiles([r['f_sub'] for r in sub])}")
@@ -60,11 +61,13 @@ def report(result: dict) -> str:
         sat = [r for r in sub if r["m_high"] >= cfg.fsub_target * m_host]
         low = [r for r in sub if r["m_high"] < cfg.fsub_target * m_host]
         if low:
-            lines.append(f"- f_sub for m_high < f_sub M_host: {min(r['f_sub'] for r in low):.5f} - {max(r['f_sub'] for r in low):.5f}")
+            lines.append(f"- f_sub for m_high < f_sub M_host: {min(r['f_sub'] for r in low):.5f} - "
+                         f"{max(r['f_sub'] for r in low):.5f}")
         if sat:
             lines.append(f"- reduced f_sub for m_high >= f_sub M_host: {min(r['reduced'] for r in sat):.5f} - "
                          f"{max(r['reduced'] for r in sat):.5f}")
-    lines.append(f"- brightest pixel, counts in {cfg.exposure_time:g} s (16/50/84%): {percentiles([r['counts'] for r in rows])}")
+    lines.append(f"- brightest pixel, counts in {cfg.exposure_time:g} s (16/50/84%): "
+                 f"{percentiles([r['counts'] for r in rows])}")
     for p in (0.01, 0.10, 0.33):
         lines.append(f"- median arc S/N per pixel at p = {p:g} (16/50/84% over images): "
                      f"{percentiles([r['snr'][p] for r in rows])}")

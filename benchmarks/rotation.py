@@ -76,7 +76,7 @@ def network_auc(model_dir: str, config: str, data_dir: str, seed: int) -> None:
     angles = rng.uniform(0, 2 * math.pi, len(images)).astype(np.float32)
     ways = {"as stored": lambda x, a: x,
             "d4": lambda x, a: data.augment(tf.constant(x), tf.constant([seed, 1], tf.int64), "d4")}
-    ways.update({f"{k}, uniform angle": (lambda k: lambda x, a: data.rotate(x, a, k))(k) for k in data.INTERPOLATIONS})
+    ways.update({f"{k}, uniform angle": lambda x, a, k=k: data.rotate(x, a, k) for k in data.INTERPOLATIONS})
     print(f"\nROC AUC of {model_dir} on the {config} validation split ({len(images)} images):")
     for name, way in ways.items():
         p = np.concatenate([model.predict_on_batch(np.asarray(way(images[i:i + 256], angles[i:i + 256])))[:, 1]
@@ -123,7 +123,8 @@ def main():
     angles = np.random.default_rng(2).uniform(0, 2 * math.pi, 256).astype(np.float32)
     print(f"{args.config}, {args.n} substructure examples of the validation split, one uniform angle each; "
           f"errors against the truth rendered at that angle, in 1%-noise sigma (RMS, mean [max])")
-    print(f"{'interpolation':14s} {'image':>15s} {'arc pixels':>15s} {'white-noise var':>16s} {'noise var (arcs)':>17s}")
+    print(f"{'interpolation':14s} {'image':>15s} {'arc pixels':>15s} {'white-noise var':>16s} "
+          f"{'noise var (arcs)':>17s}")
     for interp in data.INTERPOLATIONS:
         var = data.rotate(white, angles, interp).numpy()[:, 10:-10, 10:-10].var()
         im, arc = np.array(rows[interp]["image"]), np.array(rows[interp]["arcs"])

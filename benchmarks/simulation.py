@@ -58,10 +58,10 @@ def compare(config_name: str, n: int, repeats: int = 3) -> dict:
     ours, render_only, plain, err_ours, err_plain = [], [], [], [], []
     for i in range(n):
         ex = lens_tfds.generate_example(config_name, "train", i)
-        ours.append(_best_of(repeats, lambda: lens_tfds.generate_example(config_name, "train", i)))
-        render_only.append(_best_of(repeats, lambda: lens_tfds.render_noiseless(ex)))
-        plain.append(_best_of(repeats, lambda: lens_tfds.render_reference(ex, supersampling_factor=2,
-                                                                             supersampling_convolution=False)))
+        ours.append(_best_of(repeats, lambda i=i: lens_tfds.generate_example(config_name, "train", i)))
+        render_only.append(_best_of(repeats, lambda ex=ex: lens_tfds.render_noiseless(ex)))
+        plain.append(_best_of(repeats, lambda ex=ex: lens_tfds.render_reference(
+            ex, supersampling_factor=2, supersampling_convolution=False)))
         coarse = lens_tfds.render_reference(ex, supersampling_factor=2, supersampling_convolution=False)
         converged = lens_tfds.render_reference(ex)
         s = sigma_1pct(ex)
@@ -106,7 +106,8 @@ def phase_line(label: str, one: dict, two: dict) -> str:
     return f"{label}, 1 / 2 workers: {parts}; at most {best:.2f}x with generation at exactly 2x"
 
 
-_SPIN = "import time\nt = time.perf_counter()\ns = 0\nfor i in range(10_000_000): s += i * i\nprint(time.perf_counter() - t)"
+_SPIN = ("import time\nt = time.perf_counter()\ns = 0\nfor i in range(10_000_000): s += i * i\n"
+         "print(time.perf_counter() - t)")
 
 
 def _two_over_one(args: list[str], repeats: int) -> float:
@@ -191,7 +192,8 @@ def main(argv=None):
           "mean [max])")
     for name in POPULATIONS:
         r = compare(name, args.n)
-        print(f"{name:14s} {r['ours'].mean() * 1e3:8.1f} {r['render'].mean() * 1e3:9.1f} {r['plain'].mean() * 1e3:12.1f} "
+        print(f"{name:14s} {r['ours'].mean() * 1e3:8.1f} {r['render'].mean() * 1e3:9.1f} "
+              f"{r['plain'].mean() * 1e3:12.1f} "
               f"{r['plain'].sum() / r['ours'].sum():8.1f} {r['plain'].sum() / r['render'].sum():8.1f} "
               f"{r['err_ours'].mean():5.3f} [{r['err_ours'].max():.3f}] "
               f"{r['err_plain'].mean():5.2f} [{r['err_plain'].max():.2f}]", flush=True)

@@ -146,7 +146,7 @@ def main(argv=None) -> int:
                "--batch_size", str(args.batch_size), "--steps", str(args.steps),
                "--pipeline_images", str(args.pipeline_images)]
         proc = subprocess.run(cmd, capture_output=True, text=True)
-        lines = [l for l in proc.stdout.splitlines() if l.startswith("RESULT ")]
+        lines = [line for line in proc.stdout.splitlines() if line.startswith("RESULT ")]
         if proc.returncode or not lines:
             print(f"{replicas:>8} failed:\n{proc.stderr[-2000:]}")
             ok = False

@@ -28,16 +28,16 @@ def test_paper_cnn_shapes_follow_the_table(cnn):
     assert shapes["conv1"] == (37, 37, 16)
     assert shapes["conv2"] == (12, 12, 16)
     assert shapes["flatten"] == (2304,)
-    dense = [l for l in cnn.layers if isinstance(l, keras.layers.Dense)]
+    dense = [layer for layer in cnn.layers if isinstance(layer, keras.layers.Dense)]
     assert [d.units for d in dense] == [75, 75, 75, 75, 2]
     assert [d.activation.__name__ for d in dense] == ["relu"] * 4 + ["softmax"]
 
 
 def test_paper_cnn_layers_are_conv_bn_relu_without_padding_or_pooling(cnn):
-    convs = [l for l in cnn.layers if isinstance(l, keras.layers.Conv2D)]
+    convs = [layer for layer in cnn.layers if isinstance(layer, keras.layers.Conv2D)]
     assert [(c.filters, c.kernel_size, c.strides, c.padding) for c in convs] == [
         (16, (7, 7), (2, 2), "valid"), (16, (4, 4), (3, 3), "valid")]
-    kinds = [type(l).__name__ for l in cnn.layers]
+    kinds = [type(layer).__name__ for layer in cnn.layers]
     assert kinds[kinds.index("Conv2D"):kinds.index("Flatten")] == [
         "Conv2D", "BatchNormalization", "ReLU"] * 2
     assert not any("Pooling" in k for k in kinds)
@@ -49,8 +49,8 @@ def test_paper_cnn_parameter_count(cnn):
 
 
 def test_paper_cnn_uses_glorot_normal(cnn):
-    layers = [l for l in cnn.layers if isinstance(l, (keras.layers.Conv2D, keras.layers.Dense))]
-    assert all(isinstance(l.kernel_initializer, keras.initializers.GlorotNormal) for l in layers)
+    layers = [layer for layer in cnn.layers if isinstance(layer, (keras.layers.Conv2D, keras.layers.Dense))]
+    assert all(isinstance(layer.kernel_initializer, keras.initializers.GlorotNormal) for layer in layers)
     # The drawn weights have the Glorot std sqrt(2 / (fan_in + fan_out)) and are centred.
     kernel = np.asarray(cnn.get_layer("dense1").kernel)
     expected = math.sqrt(2.0 / (2304 + 75))
