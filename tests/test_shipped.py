@@ -3,6 +3,7 @@ import json
 
 import numpy as np
 import pytest
+import tensorflow_datasets as tfds
 
 import lens_tfds
 from training import evaluate, predict, runs
@@ -36,11 +37,31 @@ def test_lens_predict_without_model_dir_uses_the_shipped_network(shipped, tmp_pa
     assert "using the shipped nsub_p01 network" in captured.err
     p = [float(line.split("\t")[2]) for line in captured.out.splitlines()]
     assert len(p) == 4 and all(0.0 <= v <= 1.0 for v in p)
+    # one known prediction of the shipped model.keras (sha256 b7dc0831...): test image 1, m_high
+    # 4.7e8 M_sun, raw softmax 0.79834 at T = 1.1518; a newly shipped network must update it
+    assert p[1] == pytest.approx(0.767570, abs=1e-4)
     # the same numbers as the network itself, through the stored temperature
     t = json.loads((shipped / "calibration.json").read_text())["temperature"]
     expected = predict.predict_probabilities(runs.load_model(shipped), images[..., None], t)
     np.testing.assert_allclose(p, expected, atol=1e-4)
 
 
-def test_lens_evaluate_parser_defaults_to_the_shipped_network(shipped):
-    assert evaluate._parser().parse_args([]).model_dir is None
+def test_lens_evaluate_without_model_dir_uses_the_shipped_network(shipped, tiny_data_dir, tmp_path, capsys):
+    calibration_file = shipped / "calibration.json"
+    stored = calibration_file.read_bytes()
+    out = tmp_path / "eval"
+    assert evaluate.main(["--config", "single_p01", "--data_dir", tiny_data_dir, "--out", str(out)]) == 0
+    err = capsys.readouterr().err
+    assert f"using the shipped nsub_p01 network at {shipped}" in err
+    # its own temperature, which matches its model.keras: nothing refitted or written into the package
+    assert "fitted" not in err and calibration_file.read_bytes() == stored
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["model_dir"] == str(shipped) and metrics["trained_on"] == "nsub_p01"
+    assert metrics["calibration"]["temperature"] == json.loads(stored)["temperature"]
+    # the numbers are the shipped network's on the tiny test split
+    test = tfds.as_numpy(tfds.load("substructure/single_p01", data_dir=tiny_data_dir, split="test",
+                                   batch_size=-1))
+    p = runs.load_model(shipped).predict(test["image"], verbose=0)[:, 1]
+    assert metrics["n"] == len(p) == len(test["label"]) > 0
+    assert metrics["accuracy"] == pytest.approx(np.mean((p > 0.5) == test["label"]))
+    assert metrics["roc_auc"] == pytest.approx(evaluate.roc_auc(p, test["label"]), abs=1e-6)
