@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 import models
+from models import paper_cnn
 from models.paper_cnn import Standardize
 
 
@@ -31,6 +32,19 @@ def test_paper_cnn_shapes_follow_the_table(cnn):
     dense = [layer for layer in cnn.layers if isinstance(layer, keras.layers.Dense)]
     assert [d.units for d in dense] == [75, 75, 75, 75, 2]
     assert [d.activation.__name__ for d in dense] == ["relu"] * 4 + ["softmax"]
+
+
+def test_input_shape_is_every_datasets_image_shape(cnn, tmp_path):
+    """models and lens_tfds do not import each other, so their (79, 79, 1) meet only here: the
+    network's input is what every config's builder declares and generate_example makes."""
+    import tensorflow_datasets as tfds
+
+    import lens_tfds
+    assert cnn.input_shape[1:] == paper_cnn.INPUT_SHAPE
+    for name, config in lens_tfds.CONFIGS.items():
+        info = tfds.builder(f"substructure/{name}", data_dir=str(tmp_path)).info
+        assert info.features["image"].shape == (config.num_pixels, config.num_pixels, 1) == paper_cnn.INPUT_SHAPE
+    assert lens_tfds.generate_example("single_p01", "train", 0)["image"].shape == paper_cnn.INPUT_SHAPE
 
 
 def test_paper_cnn_layers_are_conv_bn_relu_without_padding_or_pooling(cnn):
