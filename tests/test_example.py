@@ -110,8 +110,9 @@ def test_anywhere_subhalo_is_anywhere():
 def test_place_returns_none_without_bright_band():
     cfg = CONFIGS["single_p01"]
     lens = dict(theta_E=1.0, center_x=0.0, center_y=0.0)
-    twin = np.zeros((79, 79))
-    twin[39, 39] = 1.0  # the only light sits at the lens centre, outside the annulus
+    n = cfg.num_pixels
+    twin = np.zeros((n, n))
+    twin[n // 2, n // 2] = 1.0  # the only light sits at the lens centre, outside the annulus
     assert placement.place_most_massive(np.random.default_rng(0), cfg, lens, twin) is None
 
 
