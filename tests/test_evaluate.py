@@ -236,3 +236,16 @@ def test_run_config_reads_both_run_json_layouts(tmp_path):
     assert runs.run_config(tmp_path) == "fsub_p33"
     (tmp_path / "run.json").write_text("[]")
     assert runs.run_config(tmp_path) is None
+
+
+def test_limit_curve_counts_the_fraction_above_each_level_per_bin():
+    m_high = [2e8, 3e8, 4e8, 2e9, 6e10, 1e11]
+    chi2 = [10.0, 30.0, 200.0, 25.0, 99.9, 100.0]
+    curve = evaluate.limit_curve(m_high, chi2)
+    assert curve["n"] == 6 and [b["n"] for b in curve["bins"]] == [3, 0, 1, 0, 0, 2]
+    first, empty, third, *_, last = curve["bins"]
+    assert (first["m_low"], first["m_high"]) == (1e8, 5e8)
+    assert first["frac_ge_25"] == pytest.approx(2 / 3) and first["frac_ge_100"] == pytest.approx(1 / 3)
+    assert empty["frac_ge_25"] is None and empty["frac_ge_100"] is None
+    assert third["frac_ge_25"] == 1.0 and third["frac_ge_100"] == 0.0  # >= 25 counts
+    assert last["frac_ge_25"] == 1.0 and last["frac_ge_100"] == 0.5  # 1e11 is in the closed last bin

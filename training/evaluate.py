@@ -15,7 +15,8 @@ metrics.json: "config", "split", "model_dir", "trained_on", "threshold", "n", "a
 "roc_auc", "macro_only" {n, k, accuracy, ci}, "substructure_bins" [{m_low, m_high, n, k,
 accuracy, ci}], "substructure_outside_bins", "delta_chi2_bins" [{low, high, ...}] (the last
 "high" is the string "inf"), "calibration" (see calibration.calibration_report, plus
-"fitted_on"), "plots". `ci` is the 95% Wilson interval [low, high]; empty bins hold n = 0 and
+"fitted_on"), "plots"; with --limit N also "limit" {n, bins [{m_low, m_high, n, frac_ge_25,
+frac_ge_100}], examples} (`limit_curve`). `ci` is the 95% Wilson interval [low, high]; empty bins hold n = 0 and
 null accuracy and ci. Bins are [low, high), the last one closed.
 
 The numbers come from pure numpy functions (`wilson_interval`, `binned_accuracy`, `roc_auc`,
@@ -273,14 +274,78 @@ def ensure_temperature(run: Path, model, config: str, data_dir, batch_size: int,
             "nll_after": nll_after, "model_sha256": digest}
 
 
+LIMIT_LEVELS = (25, 100)  # delta_chi2_marginal thresholds of the limit curve
+
+
+def limit_curve(m_high, chi2_marginal, edges=MASS_EDGES) -> dict:
+    """Returns the limit curve {n, bins: [{m_low, m_high, n, frac_ge_25, frac_ge_100}]}: per
+    m_high bin [M_sun), the fraction of substructure images whose marginal ideal-observer
+    delta_chi2 reaches each of LIMIT_LEVELS (None for an empty bin)."""
+    m_high, chi2 = np.asarray(m_high, float), np.asarray(chi2_marginal, float)
+    bins = []
+    for low, high, mask in _bin_masks(m_high, edges):
+        n = int(mask.sum())
+        entry = {"m_low": low, "m_high": high, "n": n}
+        for level in LIMIT_LEVELS:
+            entry[f"frac_ge_{level}"] = float(np.mean(chi2[mask] >= level)) if n else None
+        bins.append(entry)
+    return {"n": int(len(chi2)), "bins": bins}
+
+
+def _marginal_one(job):
+    """(index, m_high, delta_chi2, delta_chi2_marginal) of example `index` of (config, split)."""
+    config, split, index = job
+    import lens_tfds
+    from lens_tfds import observer
+
+    example = lens_tfds.generate_example(config, split, index)
+    fit = observer.delta_chi2_marginal(example, config)
+    return (index, float(example["m_high"]), float(example["delta_chi2"]),
+            float(fit["delta_chi2_marginal"]))
+
+
+def marginal_limit(config: str, split: str, n: int, workers: int | None = None) -> dict:
+    """Returns `limit_curve` of the first n substructure examples of a split (odd indices: the
+    class is the seed's parity), with the per-example values under "examples".
+
+    The examples are made again from their seeds by `lens_tfds.generate_example`, which gives
+    exactly the stored ones, and fitted by `lens_tfds.observer` in `workers` processes (default
+    one per core), with progress on stderr.
+    """
+    import multiprocessing
+    import os
+    import time
+
+    jobs = [(config, split, 2 * i + 1) for i in range(n)]
+    workers = workers or os.cpu_count() or 1
+    rows, start = [], time.time()
+    print(f"lens-evaluate: marginal ideal observer on {n} substructure images of {config} {split} "
+          f"({workers} processes)", file=sys.stderr, flush=True)
+    with multiprocessing.get_context("spawn").Pool(min(workers, n)) as pool:
+        for row in pool.imap_unordered(_marginal_one, jobs):
+            rows.append(row)
+            done = len(rows)
+            if done == n or done % max(1, n // 20) == 0:
+                left = (time.time() - start) / done * (n - done)
+                print(f"lens-evaluate: limit {done}/{n}, about {left / 60:.1f} min left",
+                      file=sys.stderr, flush=True)
+    rows.sort()
+    curve = limit_curve([r[1] for r in rows], [r[3] for r in rows])
+    curve["examples"] = [{"index": i, "m_high": m, "delta_chi2": d, "delta_chi2_marginal": c}
+                         for i, m, d, c in rows]
+    return curve
+
+
 def evaluate_run(model_dir, config: str | None, data_dir, split: str, out=None,
                  threshold: float = THRESHOLD, batch_size: int = 256,
-                 refit_calibration: bool = False, network: str | None = None) -> dict:
+                 refit_calibration: bool = False, network: str | None = None,
+                 limit: int | None = None) -> dict:
     """Evaluate a run on a split; write metrics.json and the plots into `out`; return metrics.
 
     `model_dir` None means the shipped network `network` (default runs.DEFAULT_SHIPPED). `config`
     None means the run's own config.
-    `out` None means eval/<config>; the folder actually used is metrics["out"].
+    `out` None means eval/<config>; the folder actually used is metrics["out"]. `limit` N adds
+    the marginal ideal observer's limit curve on the first N substructure images (`marginal_limit`).
     Raises runs.RunError or EvaluateError with a message for the user.
     """
     run, description = runs.resolve_run(model_dir, network)
@@ -298,6 +363,8 @@ def evaluate_run(model_dir, config: str | None, data_dir, split: str, out=None,
                "(raw softmax; temperature scaling does not move a 0.5 threshold)"}
     metrics.update(summarize(data["probs"][:, 1], data["label"], data["m_high"],
                              data["delta_chi2"], threshold))
+    if limit:
+        metrics["limit"] = marginal_limit(config, split, min(limit, int(data["label"].sum())))
     report = calibration.calibration_report(data["probs"], data["label"], cal["temperature"])
     report["fitted_on"] = cal.get("fitted_on")
     metrics["calibration"] = report
@@ -381,6 +448,15 @@ def plot_sensitivity(metrics_list: list[dict], labels: list[str], path) -> None:
             if macro:
                 ax.errorbar(x[:1], acc[:1], yerr=np.array(err[:1]).T, marker="s", capsize=3,
                             color=line[0].get_color(), linestyle="none")
+        if value is _tpr_percent:  # the limit curve beside the network's true-positive rate
+            for metrics in metrics_list[:1]:
+                for level, style in zip(LIMIT_LEVELS, ("--", ":")):
+                    frac = [math.nan if b[f"frac_ge_{level}"] is None else 100 * b[f"frac_ge_{level}"]
+                            for b in (metrics.get("limit") or {}).get("bins", [])]
+                    if frac:
+                        ax.plot(np.arange(1, len(frac) + 1), frac, color="k", linestyle=style,
+                                label=rf"marginal ideal observer, $\Delta\chi^2 \geq {level}$")
+            ax.legend(loc="upper left", fontsize="small")
         for level in (50, 75):
             ax.axhline(level, color="0.8", linestyle="--", linewidth=0.8, zorder=0)
         if macro:
@@ -476,6 +552,9 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--threshold", type=float, default=THRESHOLD,
                         help="decision threshold on p_substructure (default 0.5, as the paper)")
     parser.add_argument("--batch_size", type=positive_int, default=256)
+    parser.add_argument("--limit", type=positive_int, default=None, metavar="N",
+                        help="also fit the marginal ideal observer to the first N substructure "
+                             "images (seconds each) and write its limit curve")
     parser.add_argument("--refit_calibration", action="store_true",
                         help="fit the temperature again even if RUN/calibration.json exists")
     parser.add_argument("--compare", nargs="+", metavar="METRICS_JSON", default=None,
@@ -537,7 +616,7 @@ def main(argv=None) -> int:
             raise EvaluateError(f"--threshold {args.threshold} must lie strictly between 0 and 1")
         metrics = evaluate_run(args.model_dir, args.config, args.data_dir, args.split, args.out,
                                args.threshold, args.batch_size, args.refit_calibration,
-                               args.network)
+                               args.network, args.limit)
     except (runs.RunError, EvaluateError) as err:
         return fail("lens-evaluate", err)
     except OSError as err:  # an unwritable --out, a full disk
