@@ -154,17 +154,16 @@ def test_cli_unbuilt_config(tmp_path, capsys):
     assert "not built" in err and "Traceback" not in err
 
 
-def test_cli_appendix_on_built_config(tmp_path, capsys):
-    tfds = pytest.importorskip("tensorflow_datasets")
-    data_dir = tmp_path / "data"
-    builder = tfds.builder("substructure/single_p01", data_dir=str(data_dir))
-    builder.download_and_prepare(download_config=tfds.download.DownloadConfig(max_examples_per_split=4))
+def test_cli_appendix_on_built_config(tiny_data_dir, tmp_path, capsys):
+    import tensorflow_datasets as tfds
+    train = list(tfds.as_numpy(tfds.load("substructure/single_p01", data_dir=tiny_data_dir, split="train")))
     out, js = tmp_path / "app.png", tmp_path / "summary.json"
-    assert plots.main(["appendix", "--config", "single_p01", "--data_dir", str(data_dir), "--split", "train",
+    assert plots.main(["appendix", "--config", "single_p01", "--data_dir", tiny_data_dir, "--split", "train",
                        "--out", str(out), "--summary_json", str(js)]) == 0
     assert _is_png(out)
     text = capsys.readouterr().out
-    assert "2 substructure examples" in text  # 4 examples, classes interleaved
+    n_sub = sum(int(e["label"]) for e in train)
+    assert n_sub == len(train) // 2 and f"{n_sub} substructure examples" in text  # classes interleaved
     import json
     summary = json.loads(js.read_text())
-    assert summary["n_sub"]["median"] == 1 and summary["n_read"] == 4
+    assert summary["n_sub"]["median"] == 1 and summary["n_read"] == len(train)  # single: one subhalo each
