@@ -99,16 +99,26 @@ def test_convergence_maps_match_truth(nsub_example):
     assert np.median(smooth[ring]) == pytest.approx(0.5, rel=0.15)
 
 
+def _png_size(path) -> tuple[int, int]:
+    """(width, height) in pixels, from the PNG's IHDR chunk."""
+    head = path.read_bytes()[16:24]
+    return int.from_bytes(head[:4], "big"), int.from_bytes(head[4:], "big")
+
+
 def test_fig1_png(tmp_path, nsub_example):
     out = tmp_path / "fig1.png"
     plots.plot_pipeline(nsub_example, "nsub_p01", str(out))
     assert _is_png(out)
+    assert _png_size(out) == (2310, 484)  # five panels in a row: 21" x 4.4" at 110 dpi
 
 
-def test_grid_png(tmp_path, single_examples):
+@pytest.mark.parametrize("ncols, size", [(2, (520, 570)), (3, (780, 570)), (9, (1040, 285))])
+def test_grid_png(tmp_path, single_examples, ncols, size):
     out = tmp_path / "sub" / "grid.png"  # parent folders are made
-    plots.plot_grid(single_examples, str(out), ncols=2, title="test")
+    plots.plot_grid(single_examples, str(out), ncols=ncols, title="test")
     assert _is_png(out)
+    # 2.6" x 2.85" per panel at 100 dpi: four examples fill 2 x 2, 2 rows of 3, or one row of 4
+    assert _png_size(out) == size
 
 
 def test_appendix_png_on_generated(tmp_path, single_examples, nsub_example):
