@@ -249,3 +249,26 @@ def test_limit_curve_counts_the_fraction_above_each_level_per_bin():
     assert empty["frac_ge_25"] is None and empty["frac_ge_100"] is None
     assert third["frac_ge_25"] == 1.0 and third["frac_ge_100"] == 0.0  # >= 25 counts
     assert last["frac_ge_25"] == 1.0 and last["frac_ge_100"] == 0.5  # 1e11 is in the closed last bin
+
+
+def test_limit_fits_the_first_substructure_images_of_the_split(data_dir, tmp_path, capsys):
+    run = tmp_path / "run"
+    _save_run(run, kernel_scale=1e-3)
+    assert evaluate.main(["--model_dir", str(run), "--data_dir", data_dir, "--split", "test",
+                          "--limit", "2", "--out", str(tmp_path / "eval")]) == 0
+    assert "limit 2/2" in capsys.readouterr().err  # progress
+    limit = json.loads((tmp_path / "eval" / "metrics.json").read_text())["limit"]
+    import tensorflow_datasets as tfds
+    from lens_tfds.example import example_seed
+    stored = {int(e["seed"]): e for e in tfds.as_numpy(tfds.load(
+        f"substructure/{CONFIG}", data_dir=data_dir, split="test"))}  # stored in hashed order
+    assert limit["n"] == 2 and sum(b["n"] for b in limit["bins"]) == 2
+    for row, index in zip(limit["examples"], (1, 3)):  # odd indices are the substructure images
+        ex = stored[example_seed("test", index)]
+        assert row["index"] == index and ex["label"] == 1
+        assert row["m_high"] == pytest.approx(ex["m_high"])
+        assert row["delta_chi2"] == pytest.approx(ex["delta_chi2"], rel=1e-5)
+        assert 0 <= row["delta_chi2_marginal"] <= row["delta_chi2"] * (1 + 1e-5)
+    assert limit == {**evaluate.limit_curve([r["m_high"] for r in limit["examples"]],
+                                            [r["delta_chi2_marginal"] for r in limit["examples"]]),
+                     "examples": limit["examples"]}

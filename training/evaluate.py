@@ -305,8 +305,9 @@ def _marginal_one(job):
 
 
 def marginal_limit(config: str, split: str, n: int, workers: int | None = None) -> dict:
-    """Returns `limit_curve` of the first n substructure examples of a split (odd indices: the
-    class is the seed's parity), with the per-example values under "examples".
+    """Returns `limit_curve` of the first n substructure examples of a split by index (odd
+    indices: the class is the seed's parity; TFDS stores them in hashed order), with the
+    per-example values under "examples".
 
     The examples are made again from their seeds by `lens_tfds.generate_example`, which gives
     exactly the stored ones, and fitted by `lens_tfds.observer` in `workers` processes (default
