@@ -21,7 +21,6 @@ along rows). Images are drawn with ``origin="lower"`` so that y increases upward
 from __future__ import annotations
 
 import argparse
-import glob
 import json
 import os
 import sys
@@ -34,6 +33,8 @@ import numpy as np  # noqa: E402
 from matplotlib.colors import LogNorm  # noqa: E402
 from matplotlib.patches import Circle  # noqa: E402
 
+from training.cli import UsageError, fail  # noqa: E402  (one usage error for every tool)
+
 ANNULUS_HALF_WIDTH = 0.3  # arcsec: the paper's 0.6"-wide annulus about the Einstein ring
 ANNULUS_MASS_RANGE = (4e6, 4e9)  # M_sun: the paper's grey histogram
 SOURCE_HALF_WIDTH = 0.75  # arcsec: half side of the source-plane panel (holds source and caustic)
@@ -42,8 +43,6 @@ SOURCE_PIXELS = 250
 PERCENTILES = (2.5, 16.0, 50.0, 84.0, 97.5)
 
 
-class UsageError(Exception):
-    """Bad input from the command line: reported as one line on stderr, exit code 2."""
 
 
 # --------------------------------------------------------------------------- helpers
@@ -416,13 +415,14 @@ def _save(fig, out: str, dpi: int) -> str:
 
 def load_examples(config_name: str, data_dir: str, split: str = "train", max_examples: int | None = None):
     """Examples (numpy dicts) of a built config, read with tensorflow_datasets."""
-    if not data_dir or not os.path.isdir(data_dir):
-        raise UsageError(f"data_dir {data_dir!r} is not a directory")
-    built = glob.glob(os.path.join(data_dir, "substructure", config_name, "*", "dataset_info.json"))
-    if not built:
-        raise UsageError(f"config {config_name!r} is not built in {data_dir} (no substructure/{config_name}/"
-                         f"<version>/dataset_info.json there); build it with `tfds build lens_tfds/substructure "
-                         f"--config {config_name} --data_dir {data_dir}`")
+    from training.data import DataError, check_built
+
+    if not data_dir:
+        raise UsageError("appendix needs --data_dir, the folder of a built config")
+    try:
+        check_built(config_name, data_dir)
+    except DataError as e:
+        raise UsageError(str(e)) from None
     os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
     import tensorflow_datasets as tfds
 
@@ -534,8 +534,7 @@ def main(argv=None) -> int:
     try:
         return _run(args)
     except UsageError as e:
-        print(f"lens-plots: error: {e}", file=sys.stderr)
-        return 2
+        return fail("lens-plots", e)
 
 
 if __name__ == "__main__":  # pragma: no cover

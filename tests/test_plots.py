@@ -146,7 +146,7 @@ def test_cli_grid(tmp_path, capsys):
     (["fig1", "--config", "nsub_p01", "--index", "2", "--out", "x.png"], "macro-only"),
     (["grid", "--config", "nsub_p01", "--split", "training", "--out", "x.png"], "unknown split"),
     (["appendix", "--config", "nsub_p01", "--data_dir", "/nonexistent/dir", "--out", "x.png"],
-     "is not a directory"),
+     "data_dir '/nonexistent/dir' does not exist"),
 ])
 def test_cli_bad_input(tmp_path, capsys, monkeypatch, argv, message):
     monkeypatch.chdir(tmp_path)
@@ -161,7 +161,8 @@ def test_cli_unbuilt_config(tmp_path, capsys):
     assert plots.main(["appendix", "--config", "fsub_p33", "--data_dir", str(tmp_path),
                        "--out", str(tmp_path / "a.png")]) == 2
     err = capsys.readouterr().err
-    assert "not built" in err and "Traceback" not in err
+    assert f"config 'fsub_p33' is not built in '{tmp_path}'" in err and "tfds build" in err
+    assert "Traceback" not in err
 
 
 def test_cli_appendix_on_built_config(tiny_data_dir, tmp_path, capsys):
