@@ -8,6 +8,7 @@ registers the custom layers, so `keras.models.load_model("RUN/model.keras")` wor
 from __future__ import annotations
 
 from models import paper_cnn
+from models.paper_cnn import INPUT_SHAPE, NUM_CLASSES
 
 _REGISTRY = {
     "paper_cnn": paper_cnn.make_model,
@@ -31,4 +32,4 @@ def build_model(name: str, **kwargs):
     return make(**kwargs)
 
 
-__all__ = ["available_models", "build_model"]
+__all__ = ["INPUT_SHAPE", "NUM_CLASSES", "available_models", "build_model"]

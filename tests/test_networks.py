@@ -65,3 +65,8 @@ def test_evaluate_refuses_an_unknown_network(tmp_path):
     result = subprocess.run([sys.executable, "-m", "training.evaluate", "--network", "no_such_net",
                              "--data_dir", str(tmp_path)], capture_output=True, text=True, timeout=300)
     assert result.returncode == 2 and "no network 'no_such_net' is shipped" in result.stderr
+
+
+def test_the_tools_image_shape_is_the_networks():
+    import models
+    assert predict.IMAGE_SHAPE == tuple(models.INPUT_SHAPE[:2])

@@ -22,7 +22,7 @@ import numpy as np
 from training import calibration, runs
 from training.cli import positive_int
 
-IMAGE_SHAPE = (79, 79)
+IMAGE_SHAPE = (79, 79)  # models.INPUT_SHAPE[:2] (tested); not imported, so --help needs no Keras
 FITS_SUFFIXES = (".fits", ".fit", ".fts", ".fits.gz", ".fit.gz", ".fts.gz")
 EXIT_BAD_FILE = 1
 EXIT_NO_NETWORK = 2

@@ -100,7 +100,8 @@ def model_digest(run: Path) -> str:
 
 
 def load_model(run: Path):
-    """The keras.Model of `RUN/model.keras`, checked to map (79, 79, 1) images to 2 outputs.
+    """The keras.Model of `RUN/model.keras`, checked to map models.INPUT_SHAPE images to
+    models.NUM_CLASSES outputs.
 
     Raises RunError when the file cannot be loaded or has the wrong shape.
     """
@@ -108,17 +109,15 @@ def load_model(run: Path):
     # messages on stderr; users can still ask for them by setting the variable themselves.
     os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
     import keras
-    try:
-        # Registers the project's custom layers (if any) before deserialising.
-        import models  # noqa: F401
-    except ImportError:
-        pass
+
+    import models  # registers the project's custom layers before deserialising
     path = Path(run) / MODEL_FILE
     try:
         model = keras.models.load_model(path)
     except Exception as err:  # keras raises many types; any of them means "unusable file"
         raise RunError(f"{path}: cannot load the network ({type(err).__name__}: {err})") from None
     in_shape, out_shape = tuple(model.input_shape[1:]), tuple(model.output_shape[1:])
-    if in_shape != (79, 79, 1) or out_shape != (2,):
-        raise RunError(f"{path}: network maps {in_shape} to {out_shape}, want (79, 79, 1) to (2,)")
+    want_in, want_out = tuple(models.INPUT_SHAPE), (models.NUM_CLASSES,)
+    if in_shape != want_in or out_shape != want_out:
+        raise RunError(f"{path}: network maps {in_shape} to {out_shape}, want {want_in} to {want_out}")
     return model
