@@ -350,3 +350,30 @@ def test_a_folder_with_another_run_is_refused(data_dir, tmp_path, capsys):
     (foreign / "backup").mkdir(parents=True)
     err = run_main_expecting_error(fit_argv(data_dir, foreign), capsys)
     assert "no run.json" in err
+
+
+def test_fit_streams_simulated_examples_and_validates_on_the_stored_split(data_dir, tmp_path):
+    out = tmp_path / "run"
+    argv = fit_argv(data_dir, out, "--stream", "--examples_per_epoch", "8", "--stream_workers", "1",
+                    "--epochs", "2", "--fine_tune_epochs", "0")
+    cmd, kwargs = lens_fit(argv)
+    result = subprocess.run(cmd, **kwargs, timeout=600)
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert "streaming 8 simulated examples an epoch from seed 3000000000" in result.stdout
+    run = json.loads((out / "run.json").read_text())
+    assert run["status"] == "finished"
+    assert run["stream"] == {"first_seed": 3_000_000_000, "examples_per_epoch": 8}
+    rows = read_rows(out / "metrics.csv")
+    assert [int(r["epoch"]) for r in rows] == [0, 1]
+    # Validation is the stored split: its accuracy is a multiple of 1/16.
+    for r in rows:
+        correct = float(r["val_accuracy"]) * N_EXAMPLES
+        assert correct == pytest.approx(round(correct), abs=1e-4)
+
+
+def test_stream_refuses_train_examples_and_partial_batches(data_dir, tmp_path, capsys):
+    err = run_main_expecting_error(fit_argv(data_dir, tmp_path / "a", "--stream", "--train_examples", "8"), capsys)
+    assert "--stream trains on simulated examples" in err
+    err = run_main_expecting_error(fit_argv(data_dir, tmp_path / "b", "--stream", "--examples_per_epoch", "10"),
+                                   capsys)
+    assert "must be a multiple of the global batch 4" in err

@@ -34,7 +34,8 @@ BACKUP_DIR = "backup"
 # Arguments that define a run: a folder holding a run with other values is refused. data_dir and
 # cpu_replicas may change between attempts (moved data, another machine).
 RUN_KEYS = ("config", "model", "epochs", "fine_tune_epochs", "patience", "batch_size", "seed",
-            "learning_rate", "fine_tune_learning_rate", "augment", "train_examples")
+            "learning_rate", "fine_tune_learning_rate", "augment", "train_examples", "stream",
+            "examples_per_epoch")
 
 
 def make_parser() -> argparse.ArgumentParser:
@@ -62,6 +63,13 @@ def make_parser() -> argparse.ArgumentParser:
                         "rotate (uniform angle, interpolated), d4_rotate (reflection and uniform angle), none")
     p.add_argument("--train_examples", type=positive_int, default=None,
                    help="train on the first N examples of the training split (default: all)")
+    p.add_argument("--stream", action="store_true",
+                   help="train on examples simulated on the fly (seeds disjoint from the stored "
+                        "splits; training.stream), validating on the stored validation split")
+    p.add_argument("--examples_per_epoch", type=positive_int, default=80_000,
+                   help="with --stream: examples an epoch (a multiple of the global batch)")
+    p.add_argument("--stream_workers", type=positive_int, default=None,
+                   help="with --stream: simulating processes (default: one per spare core)")
     p.add_argument("--seed", type=int, default=0, help="seeds weights, shuffling and augmentation")
     p.add_argument("--no_cache", action="store_true",
                    help="do not keep the decoded splits in memory (about 2 GB for a full "
@@ -204,6 +212,17 @@ def check_inputs(args: argparse.Namespace) -> None:
     data.check_built(args.config, args.data_dir)
 
 
+def check_stream_args(args: argparse.Namespace, replicas: int) -> None:
+    """Raises UsageError for --stream with --train_examples, or an epoch that is not whole batches."""
+    if not args.stream:
+        return
+    if args.train_examples:
+        raise UsageError("--stream trains on simulated examples; it does not take --train_examples")
+    if args.examples_per_epoch % (args.batch_size * replicas):
+        raise UsageError(f"--examples_per_epoch {args.examples_per_epoch} must be a multiple of the "
+                         f"global batch {args.batch_size * replicas}")
+
+
 def train_split(args: argparse.Namespace) -> str:
     """Returns the TFDS split that trains the run: "train", or its first --train_examples."""
     return f"train[:{args.train_examples}]" if args.train_examples else "train"
@@ -258,6 +277,7 @@ def train(args: argparse.Namespace, extra_callbacks=()) -> dict:
     from training.callbacks import read_metrics
 
     check_inputs(args)
+    check_stream_args(args, replicas)
     state, resume_epoch = prepare_run_folder(args, "fit")
     if state.get("status") == "finished":
         print(f"{args.out}: this run has already finished; best model in {MODEL_FILE}")
@@ -269,12 +289,27 @@ def train(args: argparse.Namespace, extra_callbacks=()) -> dict:
 
     keras.utils.set_random_seed(args.seed)
     global_batch = args.batch_size * replicas
-    weights = data.class_weights(args.config, args.data_dir, train_split(args))
-    print(f"global batch: {global_batch}; class weights: {weights}", flush=True)
-    # Plain tf.data datasets: Keras distributes them itself (and maps class_weight onto them).
     cache = not args.no_cache
-    train_ds = data.get_dataset(args.config, args.data_dir, train_split(args), global_batch, True,
-                                args.seed, cache=cache, augmentation=args.augment)
+    steps = None
+    # Plain tf.data datasets: Keras distributes them itself (and maps class_weight onto them).
+    if args.stream:
+        from training import stream
+
+        weights = stream.stream_class_weights()
+        # Keras keeps one iterator across epochs when steps_per_epoch is set: epoch e trains on
+        # exactly stream.stream_seeds(e, N), also after a resume at epoch e.
+        steps = args.examples_per_epoch // global_batch
+        train_ds = stream.stream_dataset(args.config, resume_epoch, args.examples_per_epoch,
+                                         global_batch, args.stream_workers, args.seed, args.augment)
+        state["stream"] = {"first_seed": stream.stream_seeds(0, args.examples_per_epoch)[0],
+                           "examples_per_epoch": args.examples_per_epoch}
+        print(f"streaming {args.examples_per_epoch} simulated examples an epoch from seed "
+              f"{state['stream']['first_seed'] + resume_epoch * args.examples_per_epoch}", flush=True)
+    else:
+        weights = data.class_weights(args.config, args.data_dir, train_split(args))
+        train_ds = data.get_dataset(args.config, args.data_dir, train_split(args), global_batch,
+                                    True, args.seed, cache=cache, augmentation=args.augment)
+    print(f"global batch: {global_batch}; class weights: {weights}", flush=True)
     val_ds = data.get_dataset(args.config, args.data_dir, "validation", global_batch, False,
                               cache=cache)
     samples = sample_images(args)
@@ -284,7 +319,7 @@ def train(args: argparse.Namespace, extra_callbacks=()) -> dict:
     callbacks = make_callbacks(args, args.out, resume_epoch, history, samples)
     callbacks.append(keras.callbacks.BackupAndRestore(os.path.join(args.out, BACKUP_DIR)))
     model.fit(train_ds, validation_data=val_ds, epochs=total_epochs, class_weight=weights,
-              shuffle=False,  # the dataset shuffles itself
+              steps_per_epoch=steps, shuffle=False,  # the dataset shuffles itself
               callbacks=callbacks + list(extra_callbacks))
     return finish_run(args, state, workers=1, replicas=replicas, global_batch=global_batch,
                       class_weights={str(k): v for k, v in weights.items()})

@@ -88,6 +88,8 @@ def train(args, config: dict, extra_callbacks=()) -> dict:
     from training.callbacks import read_metrics
 
     check_inputs(args)
+    if args.stream:  # each worker would need its own seed range: not built yet
+        raise UsageError("--stream does not run under TF_CONFIG yet; stream on one machine")
     state = {"status": "running"}
     if chief:
         state, _ = prepare_run_folder(args, "multiworker")
