@@ -40,6 +40,21 @@ def tables(metrics: dict) -> str:
         auc = "-" if a.get("roc_auc") is None else f"{a['roc_auc']:.3f}"
         lines.append(f"| {b['m_low']:.0e} - {b['m_high']:.0e} | {b['n']} | {_pct(b['accuracy'])} | "
                      f"{_interval(b['ci'])} | {rates} | {auc} |")
+    limit = metrics.get("limit")
+    if limit:
+        # The limit curve beside the network, per m_high bin: the network's TPR at FPR 10% on the
+        # whole split, the fractions of the limit's n images that no smooth model explains.
+        lines += ["", f"Marginal ideal observer (`--limit`, the first {limit['n']} substructure images):",
+                  "", "| m_high bin (M_sun) | n | delta_chi2_marginal >= 25 % | >= 100 % | "
+                  "stored delta_chi2 >= 25 % | network TPR % at FPR 10% |", "|---|---|---|---|---|---|"]
+        examples = limit.get("examples", [])
+        for b, net in zip(limit["bins"], metrics["substructure_bins"]):
+            inside = [e for e in examples if b["m_low"] <= e["m_high"] < b["m_high"]
+                      or (b is limit["bins"][-1] and e["m_high"] == b["m_high"])]
+            known = sum(e["delta_chi2"] >= 25 for e in inside) / len(inside) if inside else None
+            lines.append(f"| {b['m_low']:.0e} - {b['m_high']:.0e} | {b['n']} | {_pct(b['frac_ge_25'])} | "
+                         f"{_pct(b['frac_ge_100'])} | {_pct(known)} | "
+                         f"{_pct((net.get('tpr_at_fpr') or {}).get('0.1'))} |")
     lines += ["", "| ideal-observer delta_chi2 bin | n | accuracy % | 95% interval |", "|---|---|---|---|"]
     for b in metrics["delta_chi2_bins"]:
         hi = b["high"] if isinstance(b["high"], str) else f"{b['high']:g}"  # JSON has no inf: "inf"
