@@ -16,6 +16,9 @@ BEAM = ("--beam_pipeline_options=runner=FnApiRunner,direct_running_mode=multi_pr
         "direct_num_workers=2")
 
 
+pytestmark = pytest.mark.slow  # builds datasets or starts processes
+
+
 def build(data_dir, *extra, config=CONFIG, n=4, check=True):
     cmd = ["tfds", "build", "lens_tfds/substructure", "--config", config, "--data_dir", str(data_dir),
            f"--max_examples_per_split={n}", *extra]

@@ -64,6 +64,7 @@ def test_tf_config_is_parsed_and_bad_ones_are_refused(monkeypatch):
             multiworker.cluster_from_env()
 
 
+@pytest.mark.slow
 def test_one_worker_gives_fits_model(tiny_data_dir, tmp_path):
     """The custom loop on a one-worker cluster and Keras fit train the same model."""
     extra = ("--epochs", "2", "--fine_tune_epochs", "1")
@@ -81,6 +82,7 @@ def test_one_worker_gives_fits_model(tiny_data_dir, tmp_path):
             assert float(r1[key]) == pytest.approx(float(r2[key]), rel=1e-5), key
 
 
+@pytest.mark.slow
 def test_two_workers_train_one_model_and_resume_after_kill_9(tiny_data_dir, tmp_path):
     out = tmp_path / "run"
     cmd = fit_cmd(tiny_data_dir, out, "--epochs", "30", "--fine_tune_epochs", "0")
@@ -119,6 +121,7 @@ def test_two_workers_train_one_model_and_resume_after_kill_9(tiny_data_dir, tmp_
     assert len(weights(out)) > 0
 
 
+@pytest.mark.slow
 def test_a_fit_run_is_not_resumed_by_the_cluster_loop(tiny_data_dir, tmp_path):
     out = tmp_path / "run"
     cmd = fit_cmd(tiny_data_dir, out, "--epochs", "3", "--fine_tune_epochs", "0")

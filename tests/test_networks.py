@@ -10,6 +10,9 @@ import pytest
 from training import predict, runs
 
 
+pytestmark = pytest.mark.slow  # builds datasets or starts processes
+
+
 def lens_predict(*argv):
     return subprocess.run([sys.executable, "-m", "training.predict", *argv],
                           capture_output=True, text=True, timeout=300)

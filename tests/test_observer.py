@@ -79,6 +79,7 @@ def substructure_fits():
     return out
 
 
+@pytest.mark.slow
 def test_marginal_lies_between_zero_and_the_known_macro_model_signal(substructure_fits):
     for ex, out in substructure_fits:
         assert ex["label"] == 1 and ex["delta_chi2"] > 25

@@ -105,6 +105,7 @@ def _png_size(path) -> tuple[int, int]:
     return int.from_bytes(head[:4], "big"), int.from_bytes(head[4:], "big")
 
 
+@pytest.mark.slow
 def test_fig1_png(tmp_path, nsub_example):
     out = tmp_path / "fig1.png"
     plots.plot_pipeline(nsub_example, "nsub_p01", str(out))

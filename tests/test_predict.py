@@ -166,6 +166,7 @@ def test_shipped_network_is_used_when_present_and_its_absence_is_an_error(
     assert float(captured.out.split("\t")[2]) == pytest.approx(_sigmoid(1.0), abs=1e-4)
 
 
+@pytest.mark.slow
 def test_console_script_exit_status_and_clean_errors(run_dir, tmp_path):
     np.save(tmp_path / "good.npy", _const(0.0)[0])
     np.save(tmp_path / "bad.npy", np.zeros((3, 3)))

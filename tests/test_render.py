@@ -141,6 +141,7 @@ def test_host_mass_matches_numerical_sis_mass():
 
 @pytest.mark.parametrize("name,index", [("single_p01", 3), ("nsub_p01", 3), ("fsub_p01", 1), ("anywhere_p01", 1),
                                         ("single_p01", 0)])
+@pytest.mark.slow
 def test_fast_renderer_matches_converged_lenstronomy(name, index):
     """render_noiseless against lenstronomy at supersampling 8 with the PSF on the fine grid:
     the spec allows 0.25 of the 1%-noise sigma (RMS) on average; we ask each of these for 0.15

@@ -1,10 +1,12 @@
 """Negative mass sheet and effective Einstein radius against closed forms and lenstronomy."""
 import numpy as np
+import pytest
 from lenstronomy.LensModel.lens_model import LensModel
 
 from lens_tfds import cosmology, sheet
 
 
+@pytest.mark.slow
 def test_mean_subhalo_convergence_matches_lenstronomy_kappa_map():
     rng = np.random.default_rng(0)
     mass = 10 ** rng.uniform(7, 10, 6)

@@ -2,10 +2,13 @@
 import dataclasses
 import tempfile
 
+import pytest
 import tensorflow_datasets as tfds
 
 from lens_tfds.config import CONFIGS
 from lens_tfds.substructure import substructure_dataset_builder as builder_lib
+
+pytestmark = pytest.mark.slow  # builds the variant
 
 TINY = dataclasses.replace(CONFIGS["single_p01"], num_examples=20)  # 16 / 2 / 2
 
