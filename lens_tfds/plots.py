@@ -454,7 +454,7 @@ def _parser() -> argparse.ArgumentParser:
     f.add_argument("--config", required=True, help="config name, e.g. nsub_p01")
     f.add_argument("--split", default="train", help="split (default train)")
     f.add_argument("--index", type=int, default=1, help="example index; odd = substructure (default 1)")
-    f.add_argument("--out", required=True, help="output PNG")
+    f.add_argument("--out", required=True, help=OUT_HELP.format("fig1"))
     f.add_argument("--dpi", type=int, default=110)
 
     g = sub.add_parser("grid", help="paper Fig. 2: a grid of observed images, alternating classes")
@@ -463,7 +463,7 @@ def _parser() -> argparse.ArgumentParser:
     g.add_argument("--start", type=int, default=0, help="first example index (default 0)")
     g.add_argument("--n", type=int, default=16, help="number of images (default 16)")
     g.add_argument("--ncols", type=int, default=4)
-    g.add_argument("--out", required=True)
+    g.add_argument("--out", required=True, help=OUT_HELP.format("grid"))
     g.add_argument("--dpi", type=int, default=100)
 
     a = sub.add_parser("appendix", help="paper Appendix A: population statistics of a built config")
@@ -471,7 +471,7 @@ def _parser() -> argparse.ArgumentParser:
     a.add_argument("--data_dir", required=True, help="TFDS data_dir holding the built config")
     a.add_argument("--split", default="train")
     a.add_argument("--max_examples", type=int, default=None, help="read at most this many examples")
-    a.add_argument("--out", required=True)
+    a.add_argument("--out", required=True, help=OUT_HELP.format("appendix"))
     a.add_argument("--summary_json", default=None, help="also write the summary statistics as JSON")
     a.add_argument("--dpi", type=int, default=100)
     return p
@@ -490,8 +490,17 @@ def _check(args):
     return config
 
 
+OUT_HELP = "output folder, for {}.png (a path ending in .png is that file)"
+
+
+def out_path(out: str, command: str) -> str:
+    """Returns the PNG that `--out OUT` names: OUT if it ends in .png, else OUT/<command>.png."""
+    return out if out.lower().endswith(".png") else os.path.join(out, f"{command}.png")
+
+
 def _run(args) -> int:
     config = _check(args)
+    args.out = out_path(args.out, args.command)
     if args.command == "fig1":
         if args.index < 0:
             raise UsageError(f"--index must be >= 0, got {args.index}")

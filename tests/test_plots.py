@@ -179,3 +179,8 @@ def test_cli_appendix_on_built_config(tiny_data_dir, tmp_path, capsys):
     import json
     summary = json.loads(js.read_text())
     assert summary["n_sub"]["median"] == 1 and summary["n_read"] == len(train)  # single: one subhalo each
+
+
+def test_out_names_a_folder_or_a_png():
+    assert plots.out_path("figures", "fig1") == "figures/fig1.png"
+    assert plots.out_path("figures/mine.PNG", "grid") == "figures/mine.PNG"

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from training import calibration, runs
-from training.cli import positive_int
+from training.cli import fail, positive_int
 
 IMAGE_SHAPE = (79, 79)  # models.INPUT_SHAPE[:2] (tested); not imported, so --help needs no Keras
 FITS_SUFFIXES = (".fits", ".fit", ".fts", ".fits.gz", ".fit.gz", ".fts.gz")
@@ -175,8 +175,7 @@ def main(argv=None) -> int:
         elif info is not None:
             temperature = info["temperature"]
     except (runs.RunError, ValueError) as err:
-        print(f"lens-predict: {err}", file=sys.stderr)
-        return EXIT_NO_NETWORK
+        return fail("lens-predict", err, EXIT_NO_NETWORK)
 
     # Read every file first: bad ones are reported at once, and no network is loaded if all are.
     stacks, failed = [], 0
@@ -198,8 +197,7 @@ def main(argv=None) -> int:
         try:
             model = runs.load_model(run)
         except runs.RunError as err:
-            print(f"lens-predict: {err}", file=sys.stderr)
-            return EXIT_NO_NETWORK
+            return fail("lens-predict", err, EXIT_NO_NETWORK)
         p = predict_probabilities(model, np.concatenate([s for _, s in stacks]), temperature,
                                   args.batch_size)
         p = iter(p)  # in the order of the concatenation: file by file, image by image
@@ -215,8 +213,7 @@ def main(argv=None) -> int:
                 writer.writerow(["file", "index", "p_substructure"])
                 writer.writerows((name, index, f"{prob:.6f}") for name, index, prob in rows)
         except OSError as err:
-            print(f"lens-predict: cannot write --out {args.out}: {err}", file=sys.stderr)
-            return EXIT_BAD_FILE
+            return fail("lens-predict", f"cannot write --out {args.out}: {err}", EXIT_BAD_FILE)
         print(f"lens-predict: wrote {out}", file=sys.stderr)
     if failed:
         print(f"lens-predict: {failed} of {len(args.files)} file(s) could not be classified",
