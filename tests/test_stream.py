@@ -1,0 +1,171 @@
+"""training.stream: seeds, order, augmentation, determinism, resume and the worker processes.
+
+The tests marked slow start worker pools (the first one imports the simulator in the fork server,
+tens of seconds on a busy machine); the others need no workers.
+"""
+import gc
+import multiprocessing
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import psutil
+import pytest
+
+from training import stream
+from training.data import DataError, weights_from_counts
+
+CONFIG = "nsub_p01"
+N, B = 8, 4  # examples per epoch, batch size: two batches an epoch
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def test_seeds_follow_epochs():
+    assert stream.STREAM_OFFSET % 4 == 0
+    assert stream.stream_seeds(0, N) == range(stream.STREAM_OFFSET, stream.STREAM_OFFSET + N)
+    assert stream.stream_seeds(1, N)[0] == stream.STREAM_OFFSET + N
+    for epoch in range(5):  # epochs are back to back: a resumed run continues the same sequence
+        assert stream.stream_seeds(epoch, 6)[-1] + 1 == stream.stream_seeds(epoch + 1, 6)[0]
+
+
+def test_seeds_disjoint_from_stored_splits():
+    from lens_tfds.config import CONFIGS
+    from lens_tfds.example import SPLIT_OFFSETS, example_seed
+
+    for config in CONFIGS.values():
+        for split, size in config.split_sizes.items():
+            assert SPLIT_OFFSETS[split] + size <= stream.STREAM_OFFSET, (config.name, split)
+    # Whatever a split's size: indices are below 1e9.
+    assert max(example_seed(split, 999_999_999) for split in SPLIT_OFFSETS) < stream.STREAM_OFFSET
+    assert min(SPLIT_OFFSETS.values()) >= 0
+
+
+def test_labels_balanced_over_an_epoch():
+    for epoch, n in [(0, 8), (1, 8), (7, 64), (3, 1000)]:
+        counts = np.bincount([s % 2 for s in stream.stream_seeds(epoch, n)], minlength=2)
+        assert counts.tolist() == [n // 2, n // 2]
+        assert stream.stream_class_weights() == weights_from_counts(counts) == {0: 2.0, 1: 2.0}
+
+
+@pytest.mark.parametrize("kwargs", [dict(examples_per_epoch=6), dict(workers=0), dict(start_epoch=-1),
+                                    dict(augmentation="mirror"), dict(config_name="nope")])
+def test_bad_arguments(kwargs):
+    args = dict(config_name=CONFIG, start_epoch=0, examples_per_epoch=N, batch_size=B, workers=1) | kwargs
+    with pytest.raises(DataError):
+        stream.stream_dataset(**args)
+
+
+def test_default_workers_leave_a_core():
+    assert stream.default_workers() == max(1, os.cpu_count() - 1)
+
+
+# ----------------------------------------------------------------------------- with workers
+
+@pytest.fixture(scope="module")
+def expected():
+    """{seed: image (79, 79, 1)} of the first 3 batches' seeds, made in this process."""
+    import lens_tfds
+
+    config = lens_tfds.get_config(CONFIG)
+    return {s: lens_tfds.generate_from_seed(config, s)["image"] for s in range(stream.STREAM_OFFSET,
+                                                                               stream.STREAM_OFFSET + 3 * B)}
+
+
+def take(num_batches, **kwargs):
+    """The first batches of a stream as numpy, and the pids of the workers that made them."""
+    args = dict(config_name=CONFIG, start_epoch=0, examples_per_epoch=N, batch_size=B, workers=2, seed=3)
+    it = iter(stream.stream_dataset(**(args | kwargs)))
+    batches = [tuple(t.numpy() for t in next(it)) for _ in range(num_batches)]
+    pids = [p.pid for p in multiprocessing.active_children()]
+    del it
+    return batches, pids
+
+
+def symmetries(image):
+    return [np.rot90(im, k, axes=(0, 1)) for im in (image, image[:, ::-1]) for k in range(4)]
+
+
+def match(batch, expected, first_seed, augmented):
+    """The seeds, in batch order, whose expected image each image of the batch is (up to the 8
+    symmetries if augmented); asserts that they are exactly the batch's seeds."""
+    images, labels = batch
+    assert images.shape == (B, 79, 79, 1) and images.dtype == np.float32 and labels.dtype == np.int64
+    seeds = []
+    for image in images:
+        found = [s for s in range(first_seed, first_seed + B)
+                 if any(np.array_equal(image, v) for v in (symmetries(expected[s]) if augmented else [expected[s]]))]
+        assert len(found) == 1
+        seeds += found
+    assert sorted(seeds) == list(range(first_seed, first_seed + B))
+    assert labels.tolist() == [s % 2 for s in seeds]
+    return seeds
+
+
+def wait_gone(pids, timeout=30.0):
+    """Asserts that none of the processes runs (nor is a zombie of ours) within `timeout` seconds."""
+    deadline = time.monotonic() + timeout
+    while True:
+        multiprocessing.active_children()  # reaps finished children
+        alive = [p for p in pids if psutil.pid_exists(p) and psutil.Process(p).status() != psutil.STATUS_ZOMBIE]
+        zombies = [p for p in pids if psutil.pid_exists(p) and psutil.Process(p).status() == psutil.STATUS_ZOMBIE
+                   and psutil.Process(p).ppid() == os.getpid()]
+        if not alive and not zombies:
+            return
+        assert time.monotonic() < deadline, f"still there: {alive} running, {zombies} zombies"
+        time.sleep(0.2)
+
+
+@pytest.mark.slow
+def test_examples_are_the_seeds_in_order(expected):
+    batches, pids = take(3, augmentation="none")  # 3 batches: into the second epoch
+    seeds = [match(batch, expected, stream.STREAM_OFFSET + b * B, augmented=False) for b, batch in enumerate(batches)]
+    assert len(pids) == 2
+    gc.collect()
+    wait_gone(pids)  # the pool ends with its iterator
+    assert not multiprocessing.active_children()
+    assert sum(s % 2 for s in sum(seeds, [])) == 3 * B // 2
+
+
+@pytest.mark.slow
+def test_augmented_deterministic_and_resumable(expected):
+    run, _ = take(3)
+    for b, batch in enumerate(run):
+        match(batch, expected, stream.STREAM_OFFSET + b * B, augmented=True)
+    again, _ = take(1, workers=1)  # the same arguments but the parallelism: the same batch
+    np.testing.assert_array_equal(again[0][0], run[0][0])
+    np.testing.assert_array_equal(again[0][1], run[0][1])
+    resumed, _ = take(1, start_epoch=1)  # a run resumed at epoch 1 trains on what epoch 1 was
+    assert match(resumed[0], expected, stream.STREAM_OFFSET + N, augmented=True)
+    np.testing.assert_array_equal(resumed[0][0], run[2][0])
+    np.testing.assert_array_equal(resumed[0][1], run[2][1])
+    other, _ = take(1, seed=4)  # another seed: the same examples, transformed otherwise
+    match(other[0], expected, stream.STREAM_OFFSET, augmented=True)
+    assert not np.array_equal(other[0][0], run[0][0])
+    gc.collect()
+
+
+KILLED_PARENT = f"""
+import multiprocessing, time
+from training import stream
+examples = stream._examples({CONFIG!r}, stream.STREAM_OFFSET, 2)
+next(examples)
+while not all(r.ready() for r in examples.gi_frame.f_locals["pending"]):  # then the workers idle
+    time.sleep(0.1)
+print(*[p.pid for p in multiprocessing.active_children()], flush=True)
+time.sleep(600)
+"""
+
+
+@pytest.mark.slow
+def test_workers_exit_when_the_parent_is_killed():
+    proc = subprocess.Popen([sys.executable, "-c", KILLED_PARENT], cwd=ROOT, stdout=subprocess.PIPE, text=True)
+    try:
+        pids = [int(p) for p in proc.stdout.readline().split()]
+        assert len(pids) == 2 and all(psutil.pid_exists(p) for p in pids)
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+    wait_gone(pids)
