@@ -104,22 +104,31 @@ def match(batch, expected, first_seed, augmented):
     return seeds
 
 
+def state(pid):
+    """(status, parent pid) of a process, None if there is none."""
+    try:
+        process = psutil.Process(pid)
+        return process.status(), process.ppid()
+    except psutil.NoSuchProcess:
+        return None
+
+
 def wait_gone(pids, timeout=30.0):
-    """Asserts that none of the processes runs (nor is a zombie of ours) within `timeout` seconds."""
+    """Asserts that within `timeout` seconds none of the processes runs or is a zombie of ours."""
     deadline = time.monotonic() + timeout
     while True:
-        multiprocessing.active_children()  # reaps finished children
-        alive = [p for p in pids if psutil.pid_exists(p) and psutil.Process(p).status() != psutil.STATUS_ZOMBIE]
-        zombies = [p for p in pids if psutil.pid_exists(p) and psutil.Process(p).status() == psutil.STATUS_ZOMBIE
-                   and psutil.Process(p).ppid() == os.getpid()]
-        if not alive and not zombies:
+        multiprocessing.active_children()  # reaps this process's finished children
+        states = {p: state(p) for p in pids}
+        left = {p: s for p, s in states.items()
+                if s is not None and (s[0] != psutil.STATUS_ZOMBIE or s[1] == os.getpid())}
+        if not left:
             return
-        assert time.monotonic() < deadline, f"still there: {alive} running, {zombies} zombies"
+        assert time.monotonic() < deadline, f"still there (status, parent): {left}"
         time.sleep(0.2)
 
 
 @pytest.mark.slow
-def test_examples_are_the_seeds_in_order(expected):
+def test_batches_hold_the_seeds_in_order(expected):
     batches, pids = take(3, augmentation="none")  # 3 batches: into the second epoch
     seeds = [match(batch, expected, stream.STREAM_OFFSET + b * B, augmented=False) for b, batch in enumerate(batches)]
     assert len(pids) == 2
@@ -147,6 +156,28 @@ def test_augmented_deterministic_and_resumable(expected):
     gc.collect()
 
 
+EXITING = f"""
+import multiprocessing
+from training import stream
+it = iter(stream.stream_dataset({CONFIG!r}, 0, {N}, {B}, workers=1, augmentation="none"))
+next(it)
+print(*[p.pid for p in multiprocessing.active_children()], flush=True)
+"""  # and exits with the iterator alive, its generator waiting for the pool
+
+
+@pytest.mark.slow
+def test_process_exits_with_a_live_stream():
+    proc = subprocess.Popen([sys.executable, "-c", EXITING], cwd=ROOT, stdout=subprocess.PIPE, text=True)
+    try:
+        out, _ = proc.communicate(timeout=240)
+    finally:
+        proc.kill()
+        proc.wait()
+    pids = [int(p) for p in out.split()]
+    assert proc.returncode == 0 and len(pids) == 1
+    wait_gone(pids)
+
+
 KILLED_PARENT = f"""
 import multiprocessing, time
 from training import stream
@@ -161,7 +192,9 @@ time.sleep(600)
 
 @pytest.mark.slow
 def test_workers_exit_when_the_parent_is_killed():
-    proc = subprocess.Popen([sys.executable, "-c", KILLED_PARENT], cwd=ROOT, stdout=subprocess.PIPE, text=True)
+    # stderr: the orphaned workers' broken pipes and the semaphores that nobody cleaned up.
+    proc = subprocess.Popen([sys.executable, "-c", KILLED_PARENT], cwd=ROOT, stdout=subprocess.PIPE,
+                            stderr=subprocess.DEVNULL, text=True)
     try:
         pids = [int(p) for p in proc.stdout.readline().split()]
         assert len(pids) == 2 and all(psutil.pid_exists(p) for p in pids)

@@ -28,6 +28,7 @@ import itertools
 import multiprocessing
 import os
 import threading
+import time
 
 STREAM_OFFSET = 3_000_000_000  # first stream seed: a multiple of 4, above every stored split's seeds
 IN_FLIGHT_PER_WORKER = 4  # seeds submitted to the pool ahead of the one tf.data waits for, per worker
@@ -89,12 +90,15 @@ def _examples(config_name: str, first_seed: int, workers: int):
 
     def on_exit():  # before multiprocessing's own exit handler, which terminates the pool
         exiting.set()
-        idle.wait(EXIT_WAIT_S)
+        if idle.wait(EXIT_WAIT_S):
+            time.sleep(0.5)  # tf.data calls the generator's finalize function: let it, in Python
 
     atexit.register(on_exit)
     try:
         pending = collections.deque()
         for seed in itertools.count(first_seed):
+            if exiting.is_set():
+                return
             pending.append(pool.apply_async(_make, (seed,)))
             if len(pending) < IN_FLIGHT_PER_WORKER * workers:
                 continue
@@ -124,6 +128,8 @@ def stream_dataset(config_name: str, start_epoch: int, examples_per_epoch: int, 
     steps_per_epoch = N // batch_size trains epoch e on exactly stream_seeds(e, N). workers: the
     processes simulating examples (None: `default_workers()`), started when the dataset is first
     iterated, one pool per iterator, terminated when the iterator is deleted or the process exits.
+    They import the main module, as multiprocessing's 'spawn' and 'forkserver' workers do: a script
+    that calls this must keep its work under `if __name__ == "__main__":`.
     Raises DataError for arguments that cannot be used.
     """
     from training.data import AUGMENTATIONS, DataError, augment
