@@ -102,8 +102,8 @@ def train(args, config: dict, extra_callbacks=()) -> dict:
     split = train_split(args)
     weights = data.class_weights(args.config, args.data_dir, split)
     print(f"global batch: {global_batch}; class weights: {weights}", flush=True)
-    steps = steps_per_epoch(args, strategy, split, global_batch)
-    train_ds, val_ds = distributed_datasets(args, strategy, split, global_batch, steps)
+    steps = steps_per_epoch(args, workers, split, global_batch)
+    train_ds, val_ds = distributed_datasets(args, strategy, workers, split, global_batch, steps)
 
     with strategy.scope():
         model = compile_model(args.model, args.learning_rate)
@@ -150,12 +150,11 @@ def train(args, config: dict, extra_callbacks=()) -> dict:
                       steps_per_epoch=steps, class_weights={str(k): v for k, v in weights.items()})
 
 
-def steps_per_epoch(args, strategy, split: str, global_batch: int) -> int:
+def steps_per_epoch(args, workers: int, split: str, global_batch: int) -> int:
     """Returns the training steps of an epoch: one pass on one worker (the last batch partial,
     as `fit` does); on several, the full global batches that the smallest share fills."""
     from training import data
 
-    workers = strategy.extended._num_workers  # input pipelines: one per worker
     sizes = data.shard_sizes(args.config, args.data_dir, split, workers)
     if workers == 1:
         return math.ceil(sizes[0] / global_batch)
@@ -166,11 +165,11 @@ def steps_per_epoch(args, strategy, split: str, global_batch: int) -> int:
     return steps
 
 
-def distributed_datasets(args, strategy, split: str, global_batch: int, steps: int):
+def distributed_datasets(args, strategy, workers: int, split: str, global_batch: int, steps: int):
     """Returns (training, validation) distributed datasets: each worker reads its own share."""
     from training import data
 
-    several = strategy.extended._num_workers > 1
+    several = workers > 1
     cache = not args.no_cache
 
     def training(context):
