@@ -352,6 +352,20 @@ def test_a_folder_with_another_run_is_refused(data_dir, tmp_path, capsys):
     assert "no run.json" in err
 
 
+def test_a_run_recorded_before_an_option_existed_resumes_at_its_default(tmp_path):
+    """A run.json written before --stream existed lacks its keys; the run must still resume."""
+    out = tmp_path / "run"
+    out.mkdir()
+    args = fit.make_parser().parse_args(fit_argv("unused", out))
+    old = {k: v for k, v in vars(args).items() if k not in ("stream", "examples_per_epoch")}
+    (out / "run.json").write_text(json.dumps({"status": "running", "args": old}))
+    record, epoch = fit.prepare_run_folder(args)
+    assert epoch == 0 and record["args"]["stream"] is False
+    args.examples_per_epoch = 64  # now differs from the default the old run had
+    with pytest.raises(fit.UsageError, match=r"examples_per_epoch=80000 \(now 64\)"):
+        fit.prepare_run_folder(args)
+
+
 def test_fit_streams_simulated_examples_and_validates_on_the_stored_split(data_dir, tmp_path):
     out = tmp_path / "run"
     argv = fit_argv(data_dir, out, "--stream", "--examples_per_epoch", "8", "--stream_workers", "1",

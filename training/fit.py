@@ -125,9 +125,12 @@ def prepare_run_folder(args: argparse.Namespace, loop: str = "fit") -> tuple[dic
     if os.path.exists(run_path):
         with open(run_path) as f:
             old = json.load(f)
-        diff = [k for k in RUN_KEYS if old.get("args", {}).get(k) != record[k]]
+        # A key that an older version did not record had its option's default then.
+        parser = make_parser()
+        stored = {k: old.get("args", {}).get(k, parser.get_default(k)) for k in RUN_KEYS}
+        diff = [k for k in RUN_KEYS if stored[k] != record[k]]
         if diff:
-            shown = ", ".join(f"{k}={old['args'].get(k)!r} (now {record[k]!r})" for k in diff)
+            shown = ", ".join(f"{k}={stored[k]!r} (now {record[k]!r})" for k in diff)
             raise UsageError(f"{out} holds a different run ({shown}); use another --out")
         started = old.get("loop", "fit")
         if started != loop and os.path.isdir(os.path.join(out, BACKUP_DIR)):
