@@ -132,3 +132,12 @@ def test_a_fit_run_is_not_resumed_by_the_cluster_loop(tiny_data_dir, tmp_path):
     text = proc.communicate(timeout=120)[0]
     assert proc.returncode == 2, text[-2000:]
     assert "was started by the fit loop; resume it without TF_CONFIG" in text
+
+
+@pytest.mark.slow
+def test_xla_and_stream_are_refused_under_tf_config(tiny_data_dir, tmp_path):
+    for flag, message in (("--xla", "--xla is for one machine"), ("--stream", "--stream does not run")):
+        proc = start(fit_cmd(tiny_data_dir, tmp_path / flag.strip("-"), flag), multiworker.local_cluster(1)[0])
+        text = proc.communicate(timeout=120)[0]
+        assert proc.returncode == 2, text[-2000:]
+        assert message in text and "Traceback" not in text

@@ -305,6 +305,20 @@ def test_logged_validation_metrics_cover_the_whole_validation_split(data_dir, tm
     assert float(row["val_accuracy"]) == pytest.approx(accuracy, abs=1e-6)
 
 
+def test_xla_trains_the_same_model(data_dir, tmp_path, capsys):
+    """--xla compiles the step with XLA (Keras leaves it off on CPU); the numbers barely move."""
+    rows = {}
+    for flag in ("", "--xla"):
+        out = tmp_path / f"run{flag}"
+        assert fit.main(fit_argv(data_dir, out, "--epochs", "2", "--fine_tune_epochs", "0",
+                                 *([flag] if flag else []))) == 0
+        assert f"XLA: {'on' if flag else 'off'}" in capsys.readouterr().out
+        rows[flag] = read_rows(out / "metrics.csv")
+    for plain, xla in zip(rows[""], rows["--xla"], strict=True):
+        assert float(xla["loss"]) == pytest.approx(float(plain["loss"]), rel=1e-3)
+        assert float(xla["val_loss"]) == pytest.approx(float(plain["val_loss"]), rel=1e-3)
+
+
 # ------------------------------------------------------------------ bad input
 
 def run_main_expecting_error(argv, capsys):

@@ -70,6 +70,9 @@ def make_parser() -> argparse.ArgumentParser:
                    help="with --stream: examples an epoch (a multiple of the global batch)")
     p.add_argument("--stream_workers", type=positive_int, default=None,
                    help="with --stream: simulating processes (default: one per spare core)")
+    p.add_argument("--xla", action="store_true",
+                   help="compile the training step with XLA, which Keras leaves off on CPU "
+                        "(faster on small CPUs: docs/BENCHMARKS.md); not under TF_CONFIG")
     p.add_argument("--seed", type=int, default=0, help="seeds weights, shuffling and augmentation")
     p.add_argument("--no_cache", action="store_true",
                    help="do not keep the decoded splits in memory (about 2 GB for a full "
@@ -318,7 +321,8 @@ def train(args: argparse.Namespace, extra_callbacks=()) -> dict:
     samples = sample_images(args)
 
     with strategy.scope():
-        model = compile_model(args.model, args.learning_rate)
+        model = compile_model(args.model, args.learning_rate, jit_compile=True if args.xla else "auto")
+    print(f"XLA: {'on' if model.jit_compile else 'off'}", flush=True)
     callbacks = make_callbacks(args, args.out, resume_epoch, history, samples)
     callbacks.append(keras.callbacks.BackupAndRestore(os.path.join(args.out, BACKUP_DIR)))
     model.fit(train_ds, validation_data=val_ds, epochs=total_epochs, class_weight=weights,

@@ -90,6 +90,8 @@ def train(args, config: dict, extra_callbacks=()) -> dict:
     check_inputs(args)
     if args.stream:  # each worker would need its own seed range: not built yet
         raise UsageError("--stream does not run under TF_CONFIG yet; stream on one machine")
+    if args.xla:
+        raise UsageError("--xla is for one machine; the TF_CONFIG loop runs without XLA")
     state = {"status": "running"}
     if chief:
         state, _ = prepare_run_folder(args, "multiworker")
