@@ -7,17 +7,24 @@ registers the custom layers, so `keras.models.load_model("RUN/model.keras")` wor
 """
 from __future__ import annotations
 
-from models import paper_cnn
+from models import paper_cnn, where_cnn
 from models.paper_cnn import INPUT_SHAPE, NUM_CLASSES
 
 _REGISTRY = {
     "paper_cnn": paper_cnn.make_model,
+    "paper_cnn_where": where_cnn.make_model,
 }
 
 
 def available_models() -> list[str]:
     """Returns the registered model names, sorted."""
     return sorted(_REGISTRY)
+
+
+def target(name: str) -> str:
+    """Returns what model `name` trains on: "label" (0 macro-only, 1 substructure) or "cell"
+    (`where_cnn`: the cell of the most massive subhalo, `where_cnn.NONE` for macro-only)."""
+    return where_cnn.TARGET if name == "paper_cnn_where" else "label"
 
 
 def build_model(name: str, **kwargs):
@@ -32,4 +39,4 @@ def build_model(name: str, **kwargs):
     return make(**kwargs)
 
 
-__all__ = ["INPUT_SHAPE", "NUM_CLASSES", "available_models", "build_model"]
+__all__ = ["INPUT_SHAPE", "NUM_CLASSES", "available_models", "build_model", "target"]

@@ -18,6 +18,7 @@ from keras import layers, ops
 
 INPUT_SHAPE = (79, 79, 1)
 NUM_CLASSES = 2
+INIT = keras.initializers.GlorotNormal  # the paper's "normal Xavier"
 
 
 @keras.saving.register_keras_serializable(package="models")
@@ -50,21 +51,27 @@ class Standardize(layers.Layer):
         return {**super().get_config(), "epsilon": self.epsilon}
 
 
-def make_model(input_shape=INPUT_SHAPE, num_classes: int = NUM_CLASSES, dense_units: int = 75,
-               num_dense: int = 4, name: str = "paper_cnn") -> keras.Model:
-    """Returns the paper's CNN (uncompiled) mapping raw images to class probabilities."""
-    init = keras.initializers.GlorotNormal
-    inputs = keras.Input(shape=input_shape, name="image")
+def features(inputs, dense_units: int = 75, num_dense: int = 4):
+    """Returns the paper's network up to its output layer: standardise, two convolutions with
+    batch norm and ReLU, flatten, `num_dense` ReLU dense layers (a (B, dense_units) tensor)."""
     x = Standardize(name="standardize")(inputs)
     for i, (size, stride) in enumerate([(7, 2), (4, 3)], start=1):
-        x = layers.Conv2D(16, size, strides=stride, padding="valid", kernel_initializer=init(),
+        x = layers.Conv2D(16, size, strides=stride, padding="valid", kernel_initializer=INIT(),
                           name=f"conv{i}")(x)
         x = layers.BatchNormalization(name=f"bn{i}")(x)
         x = layers.ReLU(name=f"relu{i}")(x)
     x = layers.Flatten(name="flatten")(x)
     for i in range(1, num_dense + 1):
-        x = layers.Dense(dense_units, activation="relu", kernel_initializer=init(),
+        x = layers.Dense(dense_units, activation="relu", kernel_initializer=INIT(),
                          name=f"dense{i}")(x)
-    outputs = layers.Dense(num_classes, activation="softmax", kernel_initializer=init(),
+    return x
+
+
+def make_model(input_shape=INPUT_SHAPE, num_classes: int = NUM_CLASSES, dense_units: int = 75,
+               num_dense: int = 4, name: str = "paper_cnn") -> keras.Model:
+    """Returns the paper's CNN (uncompiled) mapping raw images to class probabilities."""
+    inputs = keras.Input(shape=input_shape, name="image")
+    x = features(inputs, dense_units, num_dense)
+    outputs = layers.Dense(num_classes, activation="softmax", kernel_initializer=INIT(),
                            name="probabilities")(x)
     return keras.Model(inputs, outputs, name=name)

@@ -91,9 +91,13 @@ def split_size(config_name: str, data_dir: str, split: str) -> int:
 
 
 def load_split(config_name: str, data_dir: str, split: str, shuffle_files: bool = False,
-               seed: int = 0, input_context=None) -> tf.data.Dataset:
+               seed: int = 0, input_context=None, target: str = "label") -> tf.data.Dataset:
     """Returns unbatched (image float32 (79,79,1), label int64) pairs of one split, in file order
     unless shuffle_files.
+
+    target="pixel": the second element is instead the pixel row * 79 + col of the most massive
+    subhalo (x_high, y_high) for substructure images and -1 for macro-only ones (`get_dataset`
+    turns it into the cell label of `models.where_cnn`).
 
     input_context (a `tf.distribute.InputContext`): only this input pipeline's share, its files
     (TFDS's `ReadConfig(input_context=...)`) when the split has a file for every pipeline, else
@@ -104,8 +108,13 @@ def load_split(config_name: str, data_dir: str, split: str, shuffle_files: bool 
     # as_supervised decodes faster here than PartialDecoding of the two features.
     ds = tfds.load(
         f"{DATASET}/{config_name}", data_dir=data_dir, split=split, shuffle_files=shuffle_files,
-        as_supervised=True, read_config=tfds.ReadConfig(
+        as_supervised=target == "label", read_config=tfds.ReadConfig(
             shuffle_seed=seed, try_autocache=False, input_context=input_context if by_files else None))
+    if target == "pixel":
+        ds = ds.map(lambda e: (e["image"], subhalo_pixel(e["label"], e["x_high"], e["y_high"])),
+                    num_parallel_calls=tf.data.AUTOTUNE)
+    elif target != "label":
+        raise DataError(f"target {target!r} is not one of label, pixel")
     if input_context is not None and not by_files:
         ds = ds.shard(input_context.num_input_pipelines, input_context.input_pipeline_id)
     return ds
@@ -129,6 +138,41 @@ def shard_sizes(config_name: str, data_dir: str, split: str, num_pipelines: int)
         return [sum(takes[i::num_pipelines]) for i in range(num_pipelines)]
     total = sum(takes)
     return [len(range(i, total, num_pipelines)) for i in range(num_pipelines)]
+
+
+NUM_PIXELS = 79
+PIXEL_SCALE = 5.0 / NUM_PIXELS  # arcsec: the spec's 5" field of view (lens_tfds.config)
+
+
+def subhalo_pixel(label, x_high, y_high) -> tf.Tensor:
+    """Returns row * 79 + col (int64) of the pixel nearest to (x_high, y_high) (arcsec, columns
+    along x, rows along y, origin at the centre pixel) where label is 1, else -1."""
+    centre = (NUM_PIXELS - 1) / 2
+
+    def index(coord):
+        i = tf.round(tf.cast(coord, tf.float32) / PIXEL_SCALE + centre)
+        return tf.cast(tf.clip_by_value(i, 0, NUM_PIXELS - 1), tf.int64)
+
+    return tf.where(tf.cast(label, tf.int64) == 1, index(y_high) * NUM_PIXELS + index(x_high),
+                    tf.constant(-1, tf.int64))
+
+
+def augment_with_cells(images, pixels, seed, augmentation: str):
+    """Returns (images, cells): the batch transformed as `augment` does (same seed, same
+    transforms) and the `models.where_cnn` cell of each subhalo pixel carried along with it
+    (`where_cnn.NONE` where pixels is -1).
+
+    The pixel rides as a one-hot second channel, so it moves exactly as the image does; after an
+    interpolated rotation it is where that channel peaks.
+    """
+    from models.where_cnn import NONE, cell_of_pixel
+
+    n = NUM_PIXELS
+    marks = tf.reshape(tf.one_hot(pixels, n * n, dtype=images.dtype), (-1, n, n, 1))
+    moved = augment(tf.concat([images, marks], axis=-1), seed, augmentation)
+    peak = tf.argmax(tf.reshape(moved[..., 1], (-1, n * n)), axis=-1)
+    cells = tf.where(pixels >= 0, cell_of_pixel(peak // n, peak % n), tf.constant(NONE, tf.int64))
+    return moved[..., :1], cells
 
 
 AUGMENTATIONS = ("d4", "rotate", "d4_rotate", "none")
@@ -233,7 +277,7 @@ def augment(images, seed, augmentation: str) -> tf.Tensor:
 def get_dataset(config_name: str, data_dir: str, split: str, batch_size: int, training: bool,
                 seed: int = 0, cache: bool = True,
                 augmentation: str = DEFAULT_AUGMENTATION, input_context=None,
-                num_batches: int | None = None) -> tf.data.Dataset:
+                num_batches: int | None = None, target: str = "label") -> tf.data.Dataset:
     """Returns a batched, prefetched tf.data.Dataset of (image (B,79,79,1) float32, label (B,) int64).
 
     training=True: examples shuffled anew each epoch and every image transformed by
@@ -248,6 +292,8 @@ def get_dataset(config_name: str, data_dir: str, split: str, batch_size: int, tr
     shuffle and transforms from seed + i * PIPELINE_SEED_STRIDE, so pipeline 0 is the one-machine
     dataset. num_batches: exactly this many full batches per pass (training only), so that every
     worker of a cluster takes the same number of steps.
+    target="cell" (training only): labels are the cells of `models.where_cnn`, moved with each
+    transformed image (`augment_with_cells`); the images and transforms are those of "label".
     """
     if batch_size <= 0:
         raise DataError(f"batch_size must be positive, got {batch_size}")
@@ -255,8 +301,10 @@ def get_dataset(config_name: str, data_dir: str, split: str, batch_size: int, tr
         raise DataError(f"augmentation {augmentation!r} is not one of {', '.join(AUGMENTATIONS)}")
     if input_context is not None:
         seed += PIPELINE_SEED_STRIDE * input_context.input_pipeline_id
+    if target not in ("label", "cell") or (target == "cell" and not training):
+        raise DataError(f"target {target!r} is not label, or cell for a training dataset")
     ds = load_split(config_name, data_dir, split, shuffle_files=training, seed=seed,
-                    input_context=input_context)
+                    input_context=input_context, target="pixel" if target == "cell" else "label")
     if cache:
         ds = ds.cache()
     if not training:
@@ -280,6 +328,8 @@ def get_dataset(config_name: str, data_dir: str, split: str, batch_size: int, tr
     def transform(batch_seed, batch):
         images, labels = batch
         seed = tf.stack([batch_seed, tf.constant(0x5EED, tf.int64)])
+        if target == "cell":
+            return augment_with_cells(images, labels, seed, augmentation)
         return augment(images, seed, augmentation), labels
 
     ds = ds.map(transform, num_parallel_calls=tf.data.AUTOTUNE)

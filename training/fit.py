@@ -222,6 +222,10 @@ def check_stream_args(args: argparse.Namespace, replicas: int) -> None:
     """Raises UsageError for --stream with --train_examples, or an epoch that is not whole batches."""
     if not args.stream:
         return
+    import models
+
+    if models.target(args.model) != "label":
+        raise UsageError(f"--model {args.model} learns from stored subhalo positions; it does not take --stream")
     if args.train_examples:
         raise UsageError("--stream trains on simulated examples; it does not take --train_examples")
     if args.examples_per_epoch % (args.batch_size * replicas):
@@ -279,6 +283,8 @@ def train(args: argparse.Namespace, extra_callbacks=()) -> dict:
     print(f"workers: 1, replicas: {replicas}", flush=True)
 
     import keras
+
+    import models
     from training import data
     from training.callbacks import read_metrics
 
@@ -314,7 +320,8 @@ def train(args: argparse.Namespace, extra_callbacks=()) -> dict:
     else:
         weights = data.class_weights(args.config, args.data_dir, train_split(args))
         train_ds = data.get_dataset(args.config, args.data_dir, train_split(args), global_batch,
-                                    True, args.seed, cache=cache, augmentation=args.augment)
+                                    True, args.seed, cache=cache, augmentation=args.augment,
+                                    target=models.target(args.model))
     print(f"global batch: {global_batch}; class weights: {weights}", flush=True)
     val_ds = data.get_dataset(args.config, args.data_dir, "validation", global_batch, False,
                               cache=cache)
@@ -325,6 +332,9 @@ def train(args: argparse.Namespace, extra_callbacks=()) -> dict:
     print(f"XLA: {'on' if model.jit_compile else 'off'}", flush=True)
     callbacks = make_callbacks(args, args.out, resume_epoch, history, samples)
     callbacks.append(keras.callbacks.BackupAndRestore(os.path.join(args.out, BACKUP_DIR)))
+    if models.target(args.model) == "cell":  # the same weights, keyed by the cell labels
+        from models import where_cnn
+        weights = where_cnn.cell_class_weights(weights)
     model.fit(train_ds, validation_data=val_ds, epochs=total_epochs, class_weight=weights,
               steps_per_epoch=steps, shuffle=False,  # the dataset shuffles itself
               callbacks=callbacks + list(extra_callbacks))

@@ -92,6 +92,10 @@ def train(args, config: dict, extra_callbacks=()) -> dict:
         raise UsageError("--stream does not run under TF_CONFIG yet; stream on one machine")
     if args.xla:
         raise UsageError("--xla is for one machine; the TF_CONFIG loop runs without XLA")
+    import models
+
+    if models.target(args.model) != "label":
+        raise UsageError(f"--model {args.model} trains on one machine; the TF_CONFIG loop takes binary labels")
     state = {"status": "running"}
     if chief:
         state, _ = prepare_run_folder(args, "multiworker")
