@@ -1,6 +1,7 @@
 """Markdown tables of lens-evaluate results, as docs/RESULTS.md shows them.
 
     python scripts/results_tables.py eval/nsub_p01/metrics.json [more metrics.json ...]
+    python scripts/results_tables.py --runs runs/a runs/b     # training curves side by side
 
 For each file: overall accuracy, ROC AUC, macro-only accuracy, calibration, then one table per
 m_high bin and one per ideal-observer delta_chi2 bin (accuracy %, 95% Wilson interval). Numbers
@@ -62,10 +63,36 @@ def tables(metrics: dict) -> str:
     return "\n".join(lines)
 
 
+def curves(runs: list[str]) -> str:
+    """The markdown table of validation accuracy and loss per epoch of several lens-fit runs
+    (their metrics.csv), over the epochs that all of them have finished."""
+    import csv
+    import os
+
+    rows = []
+    for run in runs:
+        with open(os.path.join(run, "metrics.csv"), newline="") as f:
+            rows.append(list(csv.DictReader(f)))
+    names = [os.path.basename(os.path.normpath(r)) for r in runs]
+    lines = ["| epoch | " + " | ".join(f"{n} val acc % | {n} val loss" for n in names) + " |",
+             "|---" * (1 + 2 * len(runs)) + "|"]
+    for epoch in range(min(len(r) for r in rows)):
+        cells = [f"{100 * float(r[epoch]['val_accuracy']):.2f} | {float(r[epoch]['val_loss']):.4f}" for r in rows]
+        lines.append(f"| {rows[0][epoch]['epoch']} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("metrics", nargs="+", help="metrics.json files written by lens-evaluate")
+    parser.add_argument("metrics", nargs="*", help="metrics.json files written by lens-evaluate")
+    parser.add_argument("--runs", nargs="+", default=[], help="lens-fit run folders: their curves side by side")
     args = parser.parse_args(argv)
+    if args.runs:
+        try:
+            print(curves(args.runs))
+        except (OSError, KeyError, ValueError) as err:
+            print(f"results_tables: {err}", file=sys.stderr)
+            return 1
     for path in args.metrics:
         try:
             with open(path) as f:
