@@ -105,7 +105,7 @@ def main(argv=None) -> int:
     import keras
 
     from models import paper_cnn
-    from training.evaluate import MASS_EDGES, roc_auc, tpr_at_fpr
+    from training.evaluate import MASS_EDGES, comparison_table, roc_auc, tpr_at_fpr
 
     t0 = time.time()
     train = load(args.config, args.data_dir, f"train[:{args.train_examples}]")
@@ -137,15 +137,7 @@ def main(argv=None) -> int:
                          "tpr_at_fpr_0.1": [b["tpr_at_fpr"]["0.1"] for b in bins]}
 
     print(f"\nvalidation AUC per epoch ({args.train_examples} training images, d4, batch {args.batch_size})")
-    print("epoch  " + "  ".join(f"{h:>9s}" for h in results))
-    for e in range(args.epochs):
-        print(f"{e:5d}  " + "  ".join(f"{results[h]['val_auc'][e]:9.4f}" for h in results))
-    print("\nTPR % at FPR 10% per m_high bin (validation)")
-    labels = [f"{lo:.0e}-{hi:.0e}" for lo, hi in zip(MASS_EDGES[:-1], MASS_EDGES[1:])]
-    print(f"{'head':9s} " + " ".join(f"{b:>13s}" for b in labels))
-    for h, r in results.items():
-        print(f"{h:9s} " + " ".join(f"{100 * v:13.1f}" if v is not None else f"{'-':>13s}"
-                                    for v in r["tpr_at_fpr_0.1"]))
+    print(comparison_table(results, "head"))
     if args.out:
         with open(args.out, "w") as f:
             json.dump({"args": vars(args), "results": results}, f, indent=2)

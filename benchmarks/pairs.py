@@ -115,7 +115,7 @@ def main(argv=None) -> int:
     import keras
 
     import models
-    from training.evaluate import MASS_EDGES, predict_split, roc_auc, tpr_at_fpr
+    from training.evaluate import MASS_EDGES, comparison_table, predict_split, roc_auc, tpr_at_fpr
 
     class Decoded:  # the validation split decoded once, predicted each epoch
         def __init__(self):
@@ -153,15 +153,7 @@ def main(argv=None) -> int:
         results[arm] = {"val_auc": curve, "tpr_at_fpr_0.1": [b["tpr_at_fpr"]["0.1"] for b in bins]}
 
     print(f"\nvalidation AUC per epoch ({args.pairs} substructure + {args.pairs} macro-only training images, d4)")
-    print("epoch  independent       paired")
-    for e in range(args.epochs):
-        print(f"{e:5d}  {results['independent']['val_auc'][e]:11.4f}  {results['paired']['val_auc'][e]:11.4f}")
-    print("\nTPR % at FPR 10% per m_high bin (validation)")
-    names = [f"{lo:.0e}-{hi:.0e}" for lo, hi in zip(MASS_EDGES[:-1], MASS_EDGES[1:])]
-    print(f"{'arm':11s} " + " ".join(f"{n:>13s}" for n in names))
-    for arm, r in results.items():
-        print(f"{arm:11s} " + " ".join(f"{100 * v:13.1f}" if v is not None else f"{'-':>13s}"
-                                      for v in r["tpr_at_fpr_0.1"]))
+    print(comparison_table(results, "arm"))
     if args.out:
         with open(args.out, "w") as f:
             json.dump({"args": vars(args), "results": results}, f, indent=2)

@@ -272,3 +272,15 @@ def test_limit_fits_the_first_substructure_images_of_the_split(data_dir, tmp_pat
     assert limit == {**evaluate.limit_curve([r["m_high"] for r in limit["examples"]],
                                             [r["delta_chi2_marginal"] for r in limit["examples"]]),
                      "examples": limit["examples"]}
+
+
+def test_comparison_table_puts_networks_side_by_side():
+    results = {"independent": {"val_auc": [0.5054, 0.51604], "tpr_at_fpr_0.1": [0.11, None, 0.5, 0, 1, 0.399]},
+               "paired": {"val_auc": [0.5093], "tpr_at_fpr_0.1": [0.113] * 6}}
+    lines = evaluate.comparison_table(results, "arm").splitlines()
+    assert lines[:2] == ["epoch  independent       paired", "    0       0.5054       0.5093"]
+    assert lines[2:4] == ["", "TPR % at FPR 10% per m_high bin (validation)"]  # common epochs only
+    assert lines[4].split() == ["arm", "1e+08-5e+08", "5e+08-1e+09", "1e+09-5e+09", "5e+09-1e+10",
+                                "1e+10-5e+10", "5e+10-1e+11"]
+    assert lines[5].split() == ["independent", "11.0", "-", "50.0", "0.0", "100.0", "39.9"]
+    assert lines[6].split()[0] == "paired" and len(lines) == 7

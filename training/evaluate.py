@@ -152,6 +152,22 @@ def tpr_at_fpr(p, labels, values, edges, fprs=FPRS) -> tuple[dict, list[dict]]:
     return thresholds, bins
 
 
+def comparison_table(results: dict, label: str, edges=MASS_EDGES) -> str:
+    """Returns a text table of networks side by side: validation AUC per epoch, then TPR % at FPR
+    10% per bin of `edges`; results: {name: {"val_auc": [per epoch], "tpr_at_fpr_0.1": [per bin]}}."""
+    width = max(9, *(len(n) for n in results))
+    epochs = min(len(r["val_auc"]) for r in results.values())
+    lines = ["epoch  " + "  ".join(f"{n:>{width}s}" for n in results)]
+    lines += [f"{e:5d}  " + "  ".join(f"{r['val_auc'][e]:{width}.4f}" for r in results.values())
+              for e in range(epochs)]
+    lines += ["", "TPR % at FPR 10% per m_high bin (validation)",
+              f"{label:{width}s} " + " ".join(f"{lo:.0e}-{hi:.0e}".rjust(13) for lo, hi in zip(edges[:-1], edges[1:]))]
+    for name, r in results.items():
+        lines.append(f"{name:{width}s} " + " ".join(f"{100 * v:13.1f}" if v is not None else f"{'-':>13s}"
+                                                   for v in r["tpr_at_fpr_0.1"]))
+    return "\n".join(lines)
+
+
 def summarize(p, labels, m_high, delta_chi2, threshold: float = THRESHOLD) -> dict:
     """The sensitivity numbers of one evaluation, from p_substructure and truth per example.
 
