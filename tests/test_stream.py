@@ -156,6 +156,28 @@ def test_augmented_deterministic_and_resumable(expected):
     gc.collect()
 
 
+@pytest.mark.slow
+def test_a_seed_lost_with_its_worker_is_made_again(expected, monkeypatch, capfd):
+    """A Pool replaces a dead worker but not its task: the stream must make that seed again."""
+    import multiprocessing.pool
+
+    monkeypatch.setattr(stream, "STALL_S", 1.0)
+    examples = stream._examples(CONFIG, stream.STREAM_OFFSET, 1)
+    got = [next(examples)]
+    frame = examples.gi_frame.f_locals
+    lost, _ = frame["pending"][0]
+    # What a task lost with its worker looks like: a result that never arrives.
+    frame["pending"][0] = (lost, multiprocessing.pool.ApplyResult(frame["pool"], None, None))
+    got += [next(examples) for _ in range(3)]
+    examples.close()
+    for offset, (image, label) in enumerate(got):
+        seed = stream.STREAM_OFFSET + offset
+        np.testing.assert_array_equal(image, expected[seed])
+        assert label == seed % 2
+    assert lost == stream.STREAM_OFFSET + 1
+    assert f"stream: seed {lost} not made in 1 s (a worker died?); making it again" in capfd.readouterr().err
+
+
 EXITING = f"""
 import multiprocessing
 from training import stream
@@ -183,7 +205,7 @@ import multiprocessing, time
 from training import stream
 examples = stream._examples({CONFIG!r}, stream.STREAM_OFFSET, 2)
 next(examples)
-while not all(r.ready() for r in examples.gi_frame.f_locals["pending"]):  # then the workers idle
+while not all(r.ready() for _, r in examples.gi_frame.f_locals["pending"]):  # then the workers idle
     time.sleep(0.1)
 print(*[p.pid for p in multiprocessing.active_children()], flush=True)
 time.sleep(600)

@@ -27,12 +27,16 @@ import collections
 import itertools
 import multiprocessing
 import os
+import sys
 import threading
 import time
 
 STREAM_OFFSET = 3_000_000_000  # first stream seed: a multiple of 4, above every stored split's seeds
 IN_FLIGHT_PER_WORKER = 4  # seeds submitted to the pool ahead of the one tf.data waits for, per worker
 EXIT_WAIT_S = 10.0  # at exit, how long to wait for a generator to leave its wait for a result
+# A seed not made after this long is submitted again: its worker died (a Pool replaces dead
+# workers, not their tasks), and an example is a pure function of its seed.
+STALL_S = 120.0
 
 
 def default_workers() -> int:
@@ -99,17 +103,24 @@ def _examples(config_name: str, first_seed: int, workers: int):
         for seed in itertools.count(first_seed):
             if exiting.is_set():
                 return
-            pending.append(pool.apply_async(_make, (seed,)))
+            pending.append((seed, pool.apply_async(_make, (seed,))))
             if len(pending) < IN_FLIGHT_PER_WORKER * workers:
                 continue
-            result = pending.popleft()
+            head, result = pending.popleft()
+            attempts = [result]
             idle.clear()
-            while not result.ready():
+            since = time.monotonic()
+            while not any(r.ready() for r in attempts):
                 if exiting.is_set():
                     return
-                result.wait(0.1)
+                attempts[-1].wait(0.1)
+                if time.monotonic() - since > STALL_S:
+                    print(f"stream: seed {head} not made in {STALL_S:g} s (a worker died?); making it again",
+                          file=sys.stderr, flush=True)
+                    attempts.append(pool.apply_async(_make, (head,)))
+                    since = time.monotonic()
             idle.set()
-            yield result.get()
+            yield next(r for r in attempts if r.ready()).get()
     finally:
         atexit.unregister(on_exit)
         pool.terminate()
