@@ -12,7 +12,6 @@ rate at 10% false positives per m_high bin on the validation split.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
@@ -105,7 +104,7 @@ def main(argv=None) -> int:
     import keras
 
     from models import paper_cnn
-    from training.evaluate import MASS_EDGES, comparison_table, roc_auc, tpr_at_fpr
+    from training.evaluate import MASS_EDGES, report_comparison, roc_auc, tpr_at_fpr
 
     t0 = time.time()
     train = load(args.config, args.data_dir, f"train[:{args.train_examples}]")
@@ -136,11 +135,8 @@ def main(argv=None) -> int:
         results[head] = {"val_auc": curve, "params": model.count_params(),
                          "tpr_at_fpr_0.1": [b["tpr_at_fpr"]["0.1"] for b in bins]}
 
-    print(f"\nvalidation AUC per epoch ({args.train_examples} training images, d4, batch {args.batch_size})")
-    print(comparison_table(results, "head"))
-    if args.out:
-        with open(args.out, "w") as f:
-            json.dump({"args": vars(args), "results": results}, f, indent=2)
+    title = f"validation AUC per epoch ({args.train_examples} training images, d4, batch {args.batch_size})"
+    report_comparison(results, "head", title, args.out, vars(args))
     return 0
 
 

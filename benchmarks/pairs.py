@@ -15,7 +15,6 @@ batch 64, XLA, the same order) and are judged on the stored validation split.
 from __future__ import annotations
 
 import argparse
-import json
 import multiprocessing
 import os
 import sys
@@ -115,7 +114,7 @@ def main(argv=None) -> int:
     import keras
 
     import models
-    from training.evaluate import MASS_EDGES, comparison_table, predict_split, roc_auc, tpr_at_fpr
+    from training.evaluate import MASS_EDGES, report_comparison, predict_split, roc_auc, tpr_at_fpr
 
     class Decoded:  # the validation split decoded once, predicted each epoch
         def __init__(self):
@@ -152,11 +151,8 @@ def main(argv=None) -> int:
         _, bins = tpr_at_fpr(p_sub, val.label, val.m_high, MASS_EDGES)
         results[arm] = {"val_auc": curve, "tpr_at_fpr_0.1": [b["tpr_at_fpr"]["0.1"] for b in bins]}
 
-    print(f"\nvalidation AUC per epoch ({args.pairs} substructure + {args.pairs} macro-only training images, d4)")
-    print(comparison_table(results, "arm"))
-    if args.out:
-        with open(args.out, "w") as f:
-            json.dump({"args": vars(args), "results": results}, f, indent=2)
+    title = f"validation AUC per epoch ({args.pairs} substructure + {args.pairs} macro-only training images, d4)"
+    report_comparison(results, "arm", title, args.out, vars(args))
     return 0
 
 

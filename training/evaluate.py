@@ -168,6 +168,15 @@ def comparison_table(results: dict, label: str, edges=MASS_EDGES) -> str:
     return "\n".join(lines)
 
 
+def report_comparison(results: dict, label: str, title: str, out: str | None, record: dict) -> None:
+    """Prints `title` and `comparison_table(results, label)`; with `out`, also writes
+    {"args": record, "results": results} there as JSON."""
+    print(f"\n{title}\n{comparison_table(results, label)}")
+    if out:
+        with open(out, "w") as f:
+            json.dump({"args": record, "results": results}, f, indent=2)
+
+
 def summarize(p, labels, m_high, delta_chi2, threshold: float = THRESHOLD) -> dict:
     """The sensitivity numbers of one evaluation, from p_substructure and truth per example.
 
