@@ -14,6 +14,7 @@ _REGISTRY = {
     "paper_cnn": paper_cnn.make_model,
     "paper_cnn_where": where_cnn.make_model,
 }
+_TARGETS = {"paper_cnn_where": where_cnn.TARGET}  # models that train on more than the label
 
 
 def available_models() -> list[str]:
@@ -24,7 +25,7 @@ def available_models() -> list[str]:
 def target(name: str) -> str:
     """Returns what model `name` trains on: "label" (0 macro-only, 1 substructure) or "cell"
     (`where_cnn`: the cell of the most massive subhalo, `where_cnn.NONE` for macro-only)."""
-    return where_cnn.TARGET if name == "paper_cnn_where" else "label"
+    return _TARGETS.get(name, "label")
 
 
 def build_model(name: str, **kwargs):
