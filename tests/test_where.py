@@ -107,3 +107,30 @@ def test_lens_fit_trains_the_where_model_on_stored_positions(tiny_data_dir, tmp_
     with pytest.raises(SystemExit):
         fit.main(argv[:-6] + ["--out", str(tmp_path / "s"), "--stream", "--examples_per_epoch", "8"])
     assert "does not take --stream" in capsys.readouterr().err
+
+
+def test_two_cpu_replicas_log_the_whole_cell_loss(tiny_data_dir, tmp_path):
+    """The custom step divides the loss by the replica count for the gradient; the logged loss
+    must not be: one step of 16 images at a negligible rate logs the same loss on 1 and 2 replicas."""
+    import subprocess
+    import sys
+
+    def first_loss(replicas):
+        out = tmp_path / f"r{replicas}"
+        argv = ["--config", TINY_CONFIG, "--data_dir", tiny_data_dir, "--out", str(out), "--model",
+                "paper_cnn_where", "--batch_size", str(16 // replicas), "--epochs", "1",
+                "--fine_tune_epochs", "0", "--learning_rate", "1e-12", "--augment", "none",
+                "--num_log_images", "0", "--cpu_replicas", str(replicas)]
+        done = subprocess.run([sys.executable, "-m", "training.fit", *argv], capture_output=True,
+                              text=True, timeout=300)
+        assert done.returncode == 0, done.stderr[-3000:]
+        assert f"replicas: {replicas}" in done.stdout
+        rows = (out / "metrics.csv").read_text().splitlines()
+        header = rows[0].split(",")
+        return float(rows[1].split(",")[header.index("loss")])
+
+    one, two = first_loss(1), first_loss(2)
+    # Class weights N/N_c = 2 on a near-uniform 145-way softmax: about 2 ln 145 = 9.95.
+    assert 8 < one < 12
+    # Batch norm takes its statistics per replica (8 images, not 16): close, not equal.
+    assert two == pytest.approx(one, rel=0.1)
