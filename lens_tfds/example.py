@@ -5,6 +5,9 @@ the stored image exactly (`render_noiseless`).
 """
 from __future__ import annotations
 
+import logging
+import os
+import time
 import zlib
 
 import numpy as np
@@ -184,6 +187,24 @@ def generate_example(config_name: str, split: str, index: int) -> dict:
 
 
 _SINGLE_THREADED = []
+# A Beam build is otherwise silent until it writes (about 20 minutes for a full config on 2
+# workers): each process logs a line every PROGRESS_EVERY examples it makes.
+PROGRESS_EVERY = 2000
+_MADE = {"n": 0, "start": 0.0}
+
+
+def _count_made(config: VariantConfig, split: str) -> None:
+    """Counts an example made in this process and logs progress every PROGRESS_EVERY."""
+    if _MADE["n"] == 0:
+        _MADE["start"] = time.monotonic()
+    _MADE["n"] += 1
+    if _MADE["n"] % PROGRESS_EVERY == 0:
+        rate = _MADE["n"] / max(time.monotonic() - _MADE["start"], 1e-9)
+        total = sum(config.split_sizes.values())
+        logging.getLogger(__name__).info(
+            "substructure/%s: process %d has made %d examples (%.0f/s; last one from %s; a full "
+            "build makes %d over all processes)", config.name, os.getpid(), _MADE["n"], rate,
+            split, total)
 
 
 def keyed_example(index: int, config: VariantConfig, split: str) -> tuple[int, dict]:
@@ -195,7 +216,9 @@ def keyed_example(index: int, config: VariantConfig, split: str) -> tuple[int, d
     """
     if not _SINGLE_THREADED:
         _SINGLE_THREADED.append(threadpoolctl.threadpool_limits(limits=1, user_api="blas"))
-    return index, generate_from_seed(config, example_seed(split, index))
+    example = generate_from_seed(config, example_seed(split, index))
+    _count_made(config, split)
+    return index, example
 
 
 def _truth(example: dict, config: VariantConfig):

@@ -137,3 +137,16 @@ def test_dim_config_holds_the_same_lenses_250_times_fainter():
     np.testing.assert_allclose(ratio, 249.64, rtol=1e-6)  # the renderer is linear in amp
     # Poisson noise is relatively 250x ** 0.5 smaller: the ideal observer sees far more.
     assert bright["delta_chi2"] > 50 * dim["delta_chi2"] > 0
+
+
+def test_a_build_process_logs_its_progress(monkeypatch, caplog):
+    monkeypatch.setattr(example, "PROGRESS_EVERY", 2)
+    monkeypatch.setattr(example, "_MADE", {"n": 0, "start": 0.0})
+    config = CONFIGS["single_p01"]
+    with caplog.at_level("INFO", logger="lens_tfds.example"):
+        keyed = [example.keyed_example(i, config, "validation") for i in range(5)]
+    assert [k for k, _ in keyed] == list(range(5))
+    lines = [r.getMessage() for r in caplog.records]
+    assert len(lines) == 2, lines  # after the 2nd and the 4th example
+    assert "substructure/single_p01" in lines[1] and "has made 4 examples" in lines[1]
+    assert "from validation" in lines[1] and "a full build makes 100000" in lines[1]
