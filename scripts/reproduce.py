@@ -4,7 +4,8 @@
 
 For each config (default: the paper's 12 and nsub_p01_dim) three steps, each skipped when done:
 - build: WORK/data/substructure/<config>/<version>/ holds a complete, full-size build;
-- fit: WORK/runs/<config>/run.json says "finished" (an interrupted fit resumes);
+- fit: WORK/runs/<config>/run.json says "finished" (an interrupted fit resumes); a run of
+  another schedule (epochs, fine-tune epochs) is reported and left alone, never mixed in;
 - evaluate: WORK/eval/<config>/metrics.json is newer than the run's model.keras.
 Then the comparison figures in WORK/figures. Before each step it prints what is done, what is
 left and the expected time of the rest, from the step times measured in WORK/timings.json (or,
@@ -27,7 +28,7 @@ PAPER_CONFIGS = ["single_p01", "single_p10", "single_p33", "nsub_p01", "nsub_p10
 CONFIGS = PAPER_CONFIGS + ["nsub_p01_dim"]
 VERSION = "2.0.0"  # the builder's; a build of another version is rebuilt
 TRAIN_EXAMPLES = 80_000
-EPOCHS = 130  # lens-fit's default schedule: 100 + up to 30
+SCHEDULE = (100, 30)  # lens-fit's default schedule, the paper's: 100 epochs + up to 30
 # Step times before any are measured in WORK: on the project's 2-core VM (2026-12-16) a full
 # build took 23.5 min (docs/RESULTS.md) and lens-fit's 80,000-image epochs about 130 s
 # (1 replica, batch 64, d4). An evaluation of a 10,000-image test split takes about a minute.
@@ -47,8 +48,9 @@ FIGURES = {
 class Study:
     """The files of a study in WORK, and what they say is done."""
 
-    def __init__(self, work: Path):
+    def __init__(self, work: Path, schedule: tuple[int, int] = SCHEDULE):
         self.work = work
+        self.schedule = schedule  # (--epochs, --fine_tune_epochs) of the study's fits
         self.data = work / "data"
         self.timings_path = work / "timings.json"
 
@@ -71,11 +73,23 @@ class Study:
         except OSError:
             return 0
 
-    def fit_done(self, config: str) -> bool:
+    def _run_record(self, config: str) -> dict:
         try:
-            return json.loads((self.run(config) / "run.json").read_text()).get("status") == "finished"
+            return json.loads((self.run(config) / "run.json").read_text())
         except (OSError, ValueError):
-            return False
+            return {}
+
+    def other_schedule(self, config: str) -> tuple[int, int] | None:
+        """Returns (epochs, fine-tune epochs) of the run in WORK/runs/<config> when they are not
+        the study's (lens-fit would refuse to resume it), else None."""
+        args = self._run_record(config).get("args")
+        if not args:
+            return None
+        recorded = (args.get("epochs"), args.get("fine_tune_epochs"))
+        return None if recorded == self.schedule else recorded
+
+    def fit_done(self, config: str) -> bool:
+        return self._run_record(config).get("status") == "finished" and not self.other_schedule(config)
 
     def metrics(self, config: str) -> Path:
         return self.work / "eval" / config / "metrics.json"
@@ -106,8 +120,10 @@ class Study:
         for c in configs:
             if not self.build_done(c):
                 steps.append((c, "build", t["build"]))
+            if self.other_schedule(c):
+                continue  # its network is not the study's: neither resumed nor evaluated
             if not self.fit_done(c):
-                steps.append((c, "fit", max(EPOCHS - self.epochs_done(c), 0) * t["epoch"]))
+                steps.append((c, "fit", max(sum(self.schedule) - self.epochs_done(c), 0) * t["epoch"]))
             if not self.evaluate_done(c):
                 steps.append((c, "evaluate", t["evaluate"]))
         return steps
@@ -124,18 +140,39 @@ def report(study: Study, configs: list[str]) -> list[tuple[str, str, float]]:
     pending = {(c, s) for c, s, _ in left}
     for c in configs:
         marks = []
+        other = study.other_schedule(c)
         for step in ("build", "fit", "evaluate"):
-            if (c, step) not in pending:
+            if step != "build" and other:
+                marks.append(f"{step} blocked")
+            elif (c, step) not in pending:
                 marks.append(f"{step} done")
             elif step == "fit" and study.epochs_done(c):
-                marks.append(f"fit {study.epochs_done(c)}/{EPOCHS} epochs")
+                marks.append(f"fit {study.epochs_done(c)}/{sum(study.schedule)} epochs")
             else:
                 marks.append(f"{step} left")
+        if other:
+            marks.append(f"{study.run(c)} holds a run of {other[0]} + {other[1]} epochs, not the "
+                         f"study's {study.schedule[0]} + {study.schedule[1]}: move it away to train "
+                         "this config")
         print(f"  {c:<16} " + ", ".join(marks))
     total = sum(s for _, _, s in left)
-    print(f"  {len(left)} step(s) left, about {hours(total)}" if left else "  everything is done",
-          flush=True)
+    blocked = [c for c in configs if study.other_schedule(c)]
+    if left:
+        print(f"  {len(left)} step(s) left, about {hours(total)}", flush=True)
+    elif blocked:
+        print(f"  nothing runs; blocked by runs of another schedule: {', '.join(blocked)}", flush=True)
+    else:
+        print("  everything is done", flush=True)
     return left
+
+
+def study_schedule(fit_args: str) -> tuple[int, int]:
+    """Returns the (--epochs, --fine_tune_epochs) that `lens-fit` runs with `fit_args`."""
+    p = argparse.ArgumentParser(add_help=False)
+    p.add_argument("--epochs", type=int, default=SCHEDULE[0])
+    p.add_argument("--fine_tune_epochs", type=int, default=SCHEDULE[1])
+    known, _ = p.parse_known_args(shlex.split(fit_args))
+    return known.epochs, known.fine_tune_epochs
 
 
 def run_logged(cmd: list[str], log: Path) -> None:
@@ -156,7 +193,7 @@ def main(argv=None) -> int:
     p.add_argument("--build_workers", type=int, default=2)
     p.add_argument("--fit_args", default="", help="extra lens-fit arguments, e.g. '--cpu_replicas 2'")
     args = p.parse_args(argv)
-    study = Study(args.work)
+    study = Study(args.work, study_schedule(args.fit_args))
     logs = args.work / "logs"
     print(f"study in {args.work}:")
     left = report(study, args.configs)
@@ -189,6 +226,8 @@ def main(argv=None) -> int:
     for name, (configs, labels) in FIGURES.items():
         figure = args.work / "figures" / f"{name}.png"
         files = [study.metrics(c) for c in configs]
+        if any(study.other_schedule(c) for c in configs):
+            continue  # a panel of one schedule only
         if all(f.is_file() for f in files) and not (
                 figure.is_file() and figure.stat().st_mtime >= max(f.stat().st_mtime for f in files)):
             run_logged(["lens-evaluate", "compare", *map(str, files), "--labels", *labels,

@@ -19,7 +19,8 @@ def fake_done(work: Path, config: str, train=80_000, epochs=3) -> None:
                                            {"name": "test", "shardLengths": ["10000"]}]}))
     run = work / "runs" / config
     run.mkdir(parents=True)
-    (run / "run.json").write_text(json.dumps({"status": "finished"}))
+    args = {"epochs": reproduce.SCHEDULE[0], "fine_tune_epochs": reproduce.SCHEDULE[1]}
+    (run / "run.json").write_text(json.dumps({"status": "finished", "args": args}))
     (run / "metrics.csv").write_text("epoch,loss\n" + "".join(f"{e},1.0\n" for e in range(epochs)))
     (run / "model.keras").write_bytes(b"model")
     metrics = work / "eval" / config / "metrics.json"
@@ -51,7 +52,8 @@ def test_what_is_left_and_its_expected_time(tmp_path):
     fake_done(tmp_path, "nsub_p01")
     fake_done(tmp_path, "nsub_p33", train=1_000)  # a --max_examples_per_split build: not done
     run = tmp_path / "runs" / "nsub_p33"
-    (run / "run.json").write_text(json.dumps({"status": "running"}))  # 3 of 130 epochs done
+    record = json.loads((run / "run.json").read_text())
+    (run / "run.json").write_text(json.dumps({**record, "status": "running"}))  # 3 of 130 epochs
     (tmp_path / "timings.json").write_text(json.dumps({"build": 600.0, "epoch": 10.0}))
     study = reproduce.Study(tmp_path)
     left = study.left(["nsub_p01", "nsub_p33", "single_p01"])
@@ -59,8 +61,8 @@ def test_what_is_left_and_its_expected_time(tmp_path):
         ("nsub_p33", "build"), ("nsub_p33", "fit"),
         ("single_p01", "build"), ("single_p01", "fit"), ("single_p01", "evaluate")]
     seconds = dict(((c, s), t) for c, s, t in left)
-    assert seconds[("nsub_p33", "fit")] == (reproduce.EPOCHS - 3) * 10.0
-    assert seconds[("single_p01", "fit")] == reproduce.EPOCHS * 10.0
+    assert seconds[("nsub_p33", "fit")] == (sum(reproduce.SCHEDULE) - 3) * 10.0
+    assert seconds[("single_p01", "fit")] == sum(reproduce.SCHEDULE) * 10.0
     assert seconds[("single_p01", "evaluate")] == reproduce.DEFAULT_SECONDS["evaluate"]
     # An evaluation older than the model it evaluated is redone.
     os.utime(tmp_path / "eval" / "nsub_p01" / "metrics.json", (0, 0))
@@ -73,3 +75,26 @@ def test_what_is_left_and_its_expected_time(tmp_path):
     assert "nsub_p33         build left, fit 3/130 epochs, evaluate done" in result.stdout
     total = 600 + 127 * 10 + 600 + 130 * 10 + reproduce.DEFAULT_SECONDS["evaluate"] * 2
     assert f"6 step(s) left, about {reproduce.hours(total)}" in result.stdout
+
+
+def test_a_run_of_another_schedule_is_reported_and_left_alone(tmp_path):
+    for c in ("nsub_p01", "anywhere_p01"):
+        fake_done(tmp_path, c)
+    run = tmp_path / "runs" / "nsub_p01"
+    (run / "run.json").write_text(json.dumps({"status": "finished",
+                                              "args": {"epochs": 25, "fine_tune_epochs": 5}}))
+    study = reproduce.Study(tmp_path)
+    assert study.other_schedule("nsub_p01") == (25, 5) and study.other_schedule("anywhere_p01") is None
+    assert not study.fit_done("nsub_p01") and study.left(["nsub_p01", "anywhere_p01"]) == []
+    cmd = [sys.executable, str(ROOT / "scripts" / "reproduce.py"), str(tmp_path),
+           "--configs", "nsub_p01", "anywhere_p01"]
+    result = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
+    assert result.returncode == 0, result.stderr
+    assert "nsub_p01         build done, fit blocked, evaluate blocked" in result.stdout
+    assert "holds a run of 25 + 5 epochs, not the study's 100 + 30" in result.stdout
+    assert "blocked by runs of another schedule: nsub_p01" in result.stdout
+    assert "$ " not in result.stdout  # nothing ran: no fit refused by lens-fit, no mixed figure
+    assert not (tmp_path / "figures" / "null_test.png").exists()
+    # The same run is the study's when the study asks for its schedule.
+    assert reproduce.Study(tmp_path, reproduce.study_schedule("--epochs 25 --fine_tune_epochs 5 --xla")
+                           ).fit_done("nsub_p01")
