@@ -7,12 +7,13 @@ registers the custom layers, so `keras.models.load_model("RUN/model.keras")` wor
 """
 from __future__ import annotations
 
-from models import paper_cnn, where_cnn
+from models import paper_cnn, resnet, where_cnn
 from models.paper_cnn import INPUT_SHAPE, NUM_CLASSES
 
 _REGISTRY = {
     "paper_cnn": paper_cnn.make_model,
     "paper_cnn_where": where_cnn.make_model,
+    "resnet": resnet.make_model,
 }
 _TARGETS = {"paper_cnn_where": where_cnn.TARGET}  # models that train on more than the label
 

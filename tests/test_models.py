@@ -94,3 +94,20 @@ def test_saved_model_loads_after_import_models(cnn, tmp_path):
     loaded = keras.models.load_model(path)
     x = np.random.default_rng(2).normal(1e-3, 1e-3, size=(2, 79, 79, 1)).astype("float32")
     np.testing.assert_allclose(np.asarray(loaded(x)), np.asarray(cnn(x)), atol=1e-6)
+
+
+def test_resnet_keeps_full_resolution_first_and_takes_raw_images(tmp_path):
+    keras.utils.set_random_seed(0)
+    net = models.build_model("resnet")
+    assert net.output_shape == (None, 2)
+    shapes = {layer.name: layer.output.shape[1:] for layer in net.layers}
+    assert shapes["stem_conv"] == (79, 79, 16) and shapes["stage1_block2_out"] == (79, 79, 16)
+    assert shapes["stage4_block2_out"] == (10, 10, 128) and shapes["pool"] == (256,)
+    assert sum(math.prod(w.shape) for w in net.trainable_weights) == 700_402
+    images = np.random.default_rng(3).normal(2e-3, 1e-3, size=(2, 79, 79, 1)).astype("float32")
+    p = np.asarray(net(images, training=False))
+    np.testing.assert_allclose(p.sum(axis=1), 1.0, rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(net(images * 37.0, training=False)), p, atol=1e-5)
+    net.save(tmp_path / "resnet.keras")
+    np.testing.assert_allclose(np.asarray(keras.models.load_model(tmp_path / "resnet.keras")(images)), p,
+                               atol=1e-6)
