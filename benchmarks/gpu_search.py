@@ -76,20 +76,21 @@ def batches(arrays: dict, batch: int, seed: int):
     class D4Batches(keras.utils.PyDataset):
         def __init__(self):
             super().__init__(workers=4, use_multiprocessing=False)
-            self.epoch = 0
+            self.epoch = -1
+            self.on_epoch_end()
 
         def __len__(self):
             return len(arrays["label"]) // batch
 
         def __getitem__(self, i):
-            order = np.random.default_rng([seed, self.epoch]).permutation(len(arrays["label"]))
-            idx = np.sort(order[i * batch:(i + 1) * batch])
+            idx = np.sort(self.order[i * batch:(i + 1) * batch])
             codes = np.random.default_rng([seed, self.epoch, i]).integers(0, 8, len(idx))
             labels = arrays["label"][idx]
             return d4(arrays["image"][idx], codes), labels, weight[labels]
 
         def on_epoch_end(self):
             self.epoch += 1
+            self.order = np.random.default_rng([seed, self.epoch]).permutation(len(arrays["label"]))
 
     return D4Batches()
 
