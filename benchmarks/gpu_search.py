@@ -58,9 +58,8 @@ def d4(images: np.ndarray, codes: np.ndarray) -> np.ndarray:
     out = np.empty_like(images)
     for code in range(8):
         mask = codes == code
-        if mask.any():
-            x = np.rot90(images[mask], code % 4, axes=(1, 2))
-            out[mask] = x[:, :, ::-1] if code >= 4 else x
+        x = np.rot90(images[mask], code % 4, axes=(1, 2))
+        out[mask] = x[:, :, ::-1] if code >= 4 else x
     return out
 
 

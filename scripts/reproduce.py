@@ -138,6 +138,7 @@ def report(study: Study, configs: list[str]) -> list[tuple[str, str, float]]:
     the steps left."""
     left = study.left(configs)
     pending = {(c, s) for c, s, _ in left}
+    blocked = []
     for c in configs:
         marks = []
         other = study.other_schedule(c)
@@ -151,12 +152,12 @@ def report(study: Study, configs: list[str]) -> list[tuple[str, str, float]]:
             else:
                 marks.append(f"{step} left")
         if other:
+            blocked.append(c)
             marks.append(f"{study.run(c)} holds a run of {other[0]} + {other[1]} epochs, not the "
                          f"study's {study.schedule[0]} + {study.schedule[1]}: move it away to train "
                          "this config")
         print(f"  {c:<16} " + ", ".join(marks))
     total = sum(s for _, _, s in left)
-    blocked = [c for c in configs if study.other_schedule(c)]
     if left:
         print(f"  {len(left)} step(s) left, about {hours(total)}", flush=True)
     elif blocked:
