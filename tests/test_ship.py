@@ -1,0 +1,59 @@
+"""scripts/ship.py: a finished run becomes a shipped folder the tools use; anything else is refused."""
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "scripts"))
+import ship  # noqa: E402
+
+from conftest import TINY_CONFIG  # noqa: E402
+
+
+def _run(folder: Path, status: str) -> tuple[np.ndarray, np.ndarray]:
+    """A lens-fit-like RUN folder: paper_cnn after one Adam step, saved with its optimizer state.
+    Returns (its probabilities on a fixed batch, that batch)."""
+    from training import fit
+    model = fit.compile_model("paper_cnn", 1e-3)
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(8, 79, 79, 1)).astype("float32")
+    model.fit(x, np.arange(8) % 2, epochs=1, verbose=0)
+    folder.mkdir(parents=True)
+    model.save(folder / "model.keras")
+    (folder / "run.json").write_text(json.dumps(
+        {"status": status, "args": {"config": TINY_CONFIG, "model": "paper_cnn"}}))
+    return model.predict(x, verbose=0), x
+
+
+def test_a_finished_run_ships_with_its_calibration_and_test_metrics(tiny_data_dir, tmp_path):
+    from training import runs
+    probs, x = _run(tmp_path / "run", "finished")
+    dest = ship.ship(tmp_path / "run", tiny_data_dir, tmp_path / "shipped" / TINY_CONFIG)
+    assert sorted(p.name for p in dest.iterdir()) == sorted(ship.SHIPPED_FILES)
+    assert [p.name for p in dest.parent.iterdir()] == [TINY_CONFIG]  # no staging folder left
+    # the optimizer state is gone, the network is the same
+    assert (dest / "model.keras").stat().st_size < 0.6 * (tmp_path / "run" / "model.keras").stat().st_size
+    np.testing.assert_allclose(runs.load_model(dest).predict(x, verbose=0), probs, atol=1e-6)
+    calibration = json.loads((dest / "calibration.json").read_text())
+    assert calibration["model_sha256"] == runs.model_digest(dest)
+    assert calibration["fitted_on"] == {"config": TINY_CONFIG, "split": "validation", "n": 16}
+    metrics = json.loads((dest / "metrics.json").read_text())
+    assert (metrics["split"], metrics["n"], metrics["model_dir"]) == ("test", 16, str(dest))
+
+
+def test_an_unfinished_run_is_refused_and_the_shipped_folder_kept(tmp_path, capsys):
+    _run(tmp_path / "run", "running")
+    dest = tmp_path / "shipped" / TINY_CONFIG
+    dest.mkdir(parents=True)
+    (dest / "model.keras").write_text("the network shipped before")
+    assert ship.main([str(tmp_path / "run"), "--data_dir", str(tmp_path), "--dest", str(dest)]) == 1
+    assert "'running', not finished" in capsys.readouterr().err
+    assert [p.name for p in dest.parent.iterdir()] == [TINY_CONFIG]
+    assert (dest / "model.keras").read_text() == "the network shipped before"
+
+
+def test_a_folder_without_a_network_is_refused(tmp_path, capsys):
+    assert ship.main([str(tmp_path), "--data_dir", str(tmp_path)]) == 1
+    assert "no model.keras" in capsys.readouterr().err
