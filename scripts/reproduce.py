@@ -1,12 +1,15 @@
 """The paper's whole study, resumable: build, train and evaluate every config, then draw Fig. 4.
 
     python scripts/reproduce.py WORK [--configs C ...] [--status] [--build_workers N] [--fit_args "..."]
+        [--ship DIR]
 
 For each config (default: the paper's 12 and nsub_p01_dim) three steps, each skipped when done:
 - build: WORK/data/substructure/<config>/<version>/ holds a complete, full-size build;
 - fit: WORK/runs/<config>/run.json says "finished" (an interrupted fit resumes); a run of
   another schedule (epochs, fine-tune epochs) is reported and left alone, never mixed in;
-- evaluate: WORK/eval/<config>/metrics.json is newer than the run's model.keras.
+- evaluate: WORK/eval/<config>/metrics.json is newer than the run's model.keras;
+- ship (with --ship DIR, e.g. training/shipped): DIR/<config> holds the finished run's network
+  (its run.json is the run's), made by scripts/ship.py.
 Then the comparison figures in WORK/figures. Before each step it prints what is done, what is
 left and the expected time of the rest, from the step times measured in WORK/timings.json (or,
 before any, the defaults below). `--status` prints that and exits.
@@ -32,7 +35,7 @@ SCHEDULE = (100, 30)  # lens-fit's default schedule, the paper's: 100 epochs + u
 # Step times before any are measured in WORK: on the project's 2-core VM (2026-12-16) a full
 # build took 23.5 min (docs/RESULTS.md) and lens-fit's 80,000-image epochs about 130 s
 # (1 replica, batch 64, d4). An evaluation of a 10,000-image test split takes about a minute.
-DEFAULT_SECONDS = {"build": 23.5 * 60, "epoch": 130.0, "evaluate": 90.0}
+DEFAULT_SECONDS = {"build": 23.5 * 60, "epoch": 130.0, "evaluate": 90.0, "ship": 150.0}
 # The paper's Fig. 4 panels, and the axes beyond it.
 FIGURES = {
     "single_noise": (["single_p01", "single_p10", "single_p33"], ["1%", "10%", "33%"]),
@@ -48,9 +51,10 @@ FIGURES = {
 class Study:
     """The files of a study in WORK, and what they say is done."""
 
-    def __init__(self, work: Path, schedule: tuple[int, int] = SCHEDULE):
+    def __init__(self, work: Path, schedule: tuple[int, int] = SCHEDULE, shipped: Path | None = None):
         self.work = work
         self.schedule = schedule  # (--epochs, --fine_tune_epochs) of the study's fits
+        self.shipped = shipped  # where finished networks are shipped; None: not shipped
         self.data = work / "data"
         self.timings_path = work / "timings.json"
 
@@ -99,6 +103,17 @@ class Study:
         return (self.metrics(config).is_file() and model.is_file()
                 and self.metrics(config).stat().st_mtime >= model.stat().st_mtime)
 
+    def ship_done(self, config: str) -> bool:
+        shipped = self.shipped / config
+        try:
+            return ((shipped / "model.keras").is_file() and (shipped / "run.json").read_bytes()
+                    == (self.run(config) / "run.json").read_bytes())
+        except OSError:
+            return False
+
+    def steps(self) -> tuple[str, ...]:
+        return ("build", "fit", "evaluate") + (("ship",) if self.shipped else ())
+
     def timings(self) -> dict:
         try:
             return {**DEFAULT_SECONDS, **json.loads(self.timings_path.read_text())}
@@ -126,6 +141,8 @@ class Study:
                 steps.append((c, "fit", max(sum(self.schedule) - self.epochs_done(c), 0) * t["epoch"]))
             if not self.evaluate_done(c):
                 steps.append((c, "evaluate", t["evaluate"]))
+            if self.shipped and not self.ship_done(c):
+                steps.append((c, "ship", t["ship"]))
         return steps
 
 
@@ -142,7 +159,7 @@ def report(study: Study, configs: list[str]) -> list[tuple[str, str, float]]:
     for c in configs:
         marks = []
         other = study.other_schedule(c)
-        for step in ("build", "fit", "evaluate"):
+        for step in study.steps():
             if step != "build" and other:
                 marks.append(f"{step} blocked")
             elif (c, step) not in pending:
@@ -193,8 +210,10 @@ def main(argv=None) -> int:
     p.add_argument("--status", action="store_true", help="print what is done and left, and exit")
     p.add_argument("--build_workers", type=int, default=2)
     p.add_argument("--fit_args", default="", help="extra lens-fit arguments, e.g. '--cpu_replicas 2'")
+    p.add_argument("--ship", type=Path, metavar="DIR",
+                   help="ship each finished network into DIR/<config> (e.g. training/shipped)")
     args = p.parse_args(argv)
-    study = Study(args.work, study_schedule(args.fit_args))
+    study = Study(args.work, study_schedule(args.fit_args), args.ship)
     logs = args.work / "logs"
     print(f"study in {args.work}:")
     left = report(study, args.configs)
@@ -221,6 +240,10 @@ def main(argv=None) -> int:
             run_logged(["lens-evaluate", "--model_dir", str(study.run(config)), "--data_dir",
                         str(study.data), "--split", "test", "--out", str(study.metrics(config).parent)],
                        logs / f"evaluate_{config}.log")
+        elif step == "ship":
+            run_logged([sys.executable, str(Path(__file__).with_name("ship.py")), str(study.run(config)),
+                        "--data_dir", str(study.data), "--dest", str(study.shipped / config)],
+                       logs / f"ship_{config}.log")
         if step:
             study.record(step, time.time() - start)
         report(study, args.configs)

@@ -98,3 +98,26 @@ def test_a_run_of_another_schedule_is_reported_and_left_alone(tmp_path):
     # The same run is the study's when the study asks for its schedule.
     assert reproduce.Study(tmp_path, reproduce.study_schedule("--epochs 25 --fine_tune_epochs 5 --xla")
                            ).fit_done("nsub_p01")
+
+
+def test_with_ship_a_network_is_shipped_once_its_run_is_done(tmp_path):
+    for c in ("nsub_p01", "nsub_p33"):
+        fake_done(tmp_path, c)
+    shipped = tmp_path / "shipped"
+    (shipped / "nsub_p01").mkdir(parents=True)  # nsub_p01's network, shipped from its run
+    for name in ("run.json", "model.keras"):
+        (shipped / "nsub_p01" / name).write_bytes((tmp_path / "runs" / "nsub_p01" / name).read_bytes())
+    (shipped / "nsub_p33").mkdir()  # nsub_p33's, from another run
+    (shipped / "nsub_p33" / "model.keras").write_bytes(b"older")
+    (shipped / "nsub_p33" / "run.json").write_text(json.dumps({"status": "finished", "args": {}}))
+    study = reproduce.Study(tmp_path, shipped=shipped)
+    assert study.ship_done("nsub_p01") and not study.ship_done("nsub_p33")
+    assert [(c, s) for c, s, _ in study.left(["nsub_p01", "nsub_p33"])] == [("nsub_p33", "ship")]
+    assert reproduce.Study(tmp_path).left(["nsub_p01", "nsub_p33"]) == []  # not shipping
+    result = subprocess.run([sys.executable, str(ROOT / "scripts" / "reproduce.py"), str(tmp_path),
+                             "--configs", "nsub_p01", "nsub_p33", "--ship", str(shipped), "--status"],
+                            capture_output=True, text=True, timeout=60)
+    assert result.returncode == 0, result.stderr
+    assert "nsub_p01         build done, fit done, evaluate done, ship done" in result.stdout
+    assert "nsub_p33         build done, fit done, evaluate done, ship left" in result.stdout
+    assert f"1 step(s) left, about {reproduce.hours(reproduce.DEFAULT_SECONDS['ship'])}" in result.stdout
