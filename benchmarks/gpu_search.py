@@ -99,7 +99,7 @@ def train_candidate(name: str, train: dict, val: dict, args, out: Path) -> dict:
     import keras
 
     import models
-    from training.evaluate import MASS_EDGES, roc_auc, tpr_at_fpr
+    from training.metrics import MASS_EDGES, roc_auc, tpr_at_fpr
 
     keras.utils.set_random_seed(args.seed)
     model = models.build_model(name)
@@ -144,7 +144,7 @@ def main(argv=None) -> int:
     import keras
 
     import models
-    from training.evaluate import report_comparison
+    from training.metrics import report_comparison
 
     for name in args.models:
         if name not in models.available_models() or models.target(name) != "label":

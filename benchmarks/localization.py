@@ -42,7 +42,8 @@ def main(argv=None) -> int:
 
     import models
     from training import data
-    from training.evaluate import MASS_EDGES, predict_split, report_comparison, roc_auc, tpr_at_fpr
+    from training.evaluate import predict_split
+    from training.metrics import MASS_EDGES, report_comparison, roc_auc, tpr_at_fpr
     from training.fit import compile_model
 
     split = f"train[:{args.train_examples}]"

@@ -114,7 +114,8 @@ def main(argv=None) -> int:
     import keras
 
     import models
-    from training.evaluate import MASS_EDGES, report_comparison, predict_split, roc_auc, tpr_at_fpr
+    from training.evaluate import predict_split
+    from training.metrics import MASS_EDGES, report_comparison, roc_auc, tpr_at_fpr
 
     class Decoded:  # the validation split decoded once, predicted each epoch
         def __init__(self):

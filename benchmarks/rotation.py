@@ -66,7 +66,7 @@ def sky_sense(config, example) -> float:
 def network_auc(model_dir: str, config: str, data_dir: str, seed: int) -> None:
     """Prints the network's validation AUC on the images as stored and transformed."""
     import tensorflow as tf
-    from training import evaluate, runs
+    from training import metrics, runs
 
     model = runs.load_model(runs.resolve_run(model_dir)[0])
     ds = data.get_dataset(config, data_dir, "validation", 256, training=False, cache=False)
@@ -81,7 +81,7 @@ def network_auc(model_dir: str, config: str, data_dir: str, seed: int) -> None:
     for name, way in ways.items():
         p = np.concatenate([model.predict_on_batch(np.asarray(way(images[i:i + 256], angles[i:i + 256])))[:, 1]
                             for i in range(0, len(images), 256)])
-        print(f"  {name:26s} {evaluate.roc_auc(p, labels):.3f}")
+        print(f"  {name:26s} {metrics.roc_auc(p, labels):.3f}")
 
 
 def main():

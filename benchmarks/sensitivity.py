@@ -62,10 +62,10 @@ def run_row(config: str, augment: str, n: int, args) -> dict:
 def table(rows: list[tuple[str, str, int]], results: list[dict]) -> str:
     """The ablation as a text table: AUC, macro-only accuracy, accuracy per m_high bin and the
     true-positive rate at 10% false positives per bin, in %."""
-    from training.evaluate import _mass_label
+    from training.figures import mass_label
 
     bins = results[0]["substructure_bins"]
-    names = [_mass_label(b["m_low"], b["m_high"]) for b in bins]
+    names = [mass_label(b["m_low"], b["m_high"]) for b in bins]
     head = (f"{'config':13s} {'augment':9s} {'N':>6s} {'AUC':>6s} {'macro':>6s} "
             + " ".join(f"{n:>11s}" for n in names))
     lines = [head, "accuracy at 0.5 [%], then true-positive rate at FPR 10% [%] per m_high bin"]

@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from training import evaluate, runs
+from training import evaluate, metrics, runs
 
 CONFIG = "single_p01"
 
@@ -14,15 +14,15 @@ CONFIG = "single_p01"
 
 def test_wilson_interval_known_values():
     # Hand-computed with z = 1.96: centre (k/n + z^2/2n) / (1 + z^2/n), half-width likewise.
-    assert evaluate.wilson_interval(5, 10) == pytest.approx((0.236593, 0.763407), abs=1e-5)
-    assert evaluate.wilson_interval(0, 10) == pytest.approx((0.0, 0.277539), abs=1e-5)
-    assert evaluate.wilson_interval(10, 10) == pytest.approx((0.722461, 1.0), abs=1e-5)
-    assert evaluate.wilson_interval(81, 100) == pytest.approx((0.722212, 0.874852), abs=1e-5)
-    assert all(math.isnan(x) for x in evaluate.wilson_interval(0, 0))
+    assert metrics.wilson_interval(5, 10) == pytest.approx((0.236593, 0.763407), abs=1e-5)
+    assert metrics.wilson_interval(0, 10) == pytest.approx((0.0, 0.277539), abs=1e-5)
+    assert metrics.wilson_interval(10, 10) == pytest.approx((0.722461, 1.0), abs=1e-5)
+    assert metrics.wilson_interval(81, 100) == pytest.approx((0.722212, 0.874852), abs=1e-5)
+    assert all(math.isnan(x) for x in metrics.wilson_interval(0, 0))
 
 
 def test_binned_accuracy_on_hand_made_predictions():
-    edges = evaluate.MASS_EDGES
+    edges = metrics.MASS_EDGES
     # m_high, p_substructure; all are substructure images (label 1).
     rows = [
         (2e8, 0.2), (3e8, 0.6), (4.9e8, 0.4), (1e8, 0.1),  # bin 0: 1 of 4 right
@@ -33,24 +33,24 @@ def test_binned_accuracy_on_hand_made_predictions():
         (7e10, 0.5),                                        # p == 0.5 is not substructure
     ]
     m, p = np.array(rows).T
-    bins = evaluate.binned_accuracy(p, np.ones(len(p), int), m, edges, 0.5, ("m_low", "m_high"))
+    bins = metrics.binned_accuracy(p, np.ones(len(p), int), m, edges, 0.5, ("m_low", "m_high"))
     assert [(b["m_low"], b["m_high"]) for b in bins] == list(zip(edges[:-1], edges[1:]))
     assert [b["n"] for b in bins] == [4, 1, 3, 0, 0, 2]
     assert [b["k"] for b in bins] == [1, 1, 2, 0, 0, 1]
     assert bins[0]["accuracy"] == 0.25
     assert bins[2]["accuracy"] == pytest.approx(2 / 3)
     assert bins[3]["accuracy"] is None and bins[3]["ci"] is None
-    assert bins[0]["ci"] == pytest.approx(list(evaluate.wilson_interval(1, 4)))
+    assert bins[0]["ci"] == pytest.approx(list(metrics.wilson_interval(1, 4)))
     # A lower threshold turns the p = 0.4 and 0.3 images into hits, and 0.5 too.
-    low = evaluate.binned_accuracy(p, np.ones(len(p), int), m, edges, 0.25)
+    low = metrics.binned_accuracy(p, np.ones(len(p), int), m, edges, 0.25)
     assert [b["k"] for b in low] == [2, 1, 3, 0, 0, 2]
 
 
 def test_roc_auc_rank_statistic():
-    assert evaluate.roc_auc([0.1, 0.4, 0.35, 0.8], [0, 0, 1, 1]) == pytest.approx(0.75)
-    assert evaluate.roc_auc([0.5, 0.5, 0.5], [0, 1, 1]) == pytest.approx(0.5)  # ties count half
-    assert evaluate.roc_auc([0.9, 0.1], [0, 1]) == 0.0
-    assert math.isnan(evaluate.roc_auc([0.2, 0.3], [1, 1]))
+    assert metrics.roc_auc([0.1, 0.4, 0.35, 0.8], [0, 0, 1, 1]) == pytest.approx(0.75)
+    assert metrics.roc_auc([0.5, 0.5, 0.5], [0, 1, 1]) == pytest.approx(0.5)  # ties count half
+    assert metrics.roc_auc([0.9, 0.1], [0, 1]) == 0.0
+    assert math.isnan(metrics.roc_auc([0.2, 0.3], [1, 1]))
 
 
 def test_summarize_keeps_macro_only_apart_and_bins_delta_chi2():
@@ -58,10 +58,10 @@ def test_summarize_keeps_macro_only_apart_and_bins_delta_chi2():
     p = np.array([0.1, 0.2, 0.7, 0.3, 0.2, 0.9, 0.8, 0.6, 0.95])
     m_high = np.array([0, 0, 0, 0, 2e8, 6e8, 2e9, 2e10, 8e10])
     chi2 = np.array([0, 0, 0, 0, 0.5, 3.0, 10.0, 50.0, 1e4])
-    s = evaluate.summarize(p, labels, m_high, chi2)
+    s = metrics.summarize(p, labels, m_high, chi2)
     assert s["threshold"] == 0.5 and s["n"] == 9
     assert s["macro_only"]["n"] == 4 and s["macro_only"]["accuracy"] == 0.75
-    assert s["macro_only"]["ci"] == pytest.approx(list(evaluate.wilson_interval(3, 4)))
+    assert s["macro_only"]["ci"] == pytest.approx(list(metrics.wilson_interval(3, 4)))
     assert [b["n"] for b in s["substructure_bins"]] == [1, 1, 1, 0, 1, 1]
     assert [b["accuracy"] for b in s["substructure_bins"]] == [0.0, 1.0, 1.0, None, 1.0, 1.0]
     assert s["substructure_outside_bins"] == 0
@@ -76,15 +76,15 @@ def test_summarize_keeps_macro_only_apart_and_bins_delta_chi2():
 def test_tpr_at_fpr_and_auc_per_bin_on_hand_made_scores():
     # 20 macro-only scores 0.00 .. 0.95: at FPR 10% exactly two (0.90, 0.95) may lie above.
     neg = np.arange(20) / 20
-    assert evaluate.threshold_at_fpr(neg, 0.1) == 0.85
-    assert np.mean(neg > evaluate.threshold_at_fpr(neg, 0.05)) == 0.05
-    assert evaluate.threshold_at_fpr(neg, 0.01) == 0.95  # 0.2 allowed: none above
+    assert metrics.threshold_at_fpr(neg, 0.1) == 0.85
+    assert np.mean(neg > metrics.threshold_at_fpr(neg, 0.05)) == 0.05
+    assert metrics.threshold_at_fpr(neg, 0.01) == 0.95  # 0.2 allowed: none above
     pos_low = np.array([0.1, 0.5, 0.86, 0.99])  # in (1-5)e8
     pos_high = np.array([0.9, 0.97, 0.98, 0.99, 0.999])  # in (5-10)e10
     p = np.concatenate([neg, pos_low, pos_high])
     labels = np.r_[np.zeros(20), np.ones(9)].astype(int)
     m_high = np.r_[np.zeros(20), np.full(4, 2e8), np.full(5, 7e10)]
-    s = evaluate.summarize(p, labels, m_high, m_high)
+    s = metrics.summarize(p, labels, m_high, m_high)
     assert s["fpr_thresholds"] == {"0.01": 0.95, "0.05": 0.9, "0.1": 0.85}
     low, high = s["substructure_bins"][0], s["substructure_bins"][-1]
     assert low["tpr_at_fpr"] == {"0.01": 0.25, "0.05": 0.25, "0.1": 0.5}
@@ -137,38 +137,38 @@ def test_lens_evaluate_writes_metrics_schema_plots_and_calibration(data_dir, tmp
     out = tmp_path / "eval"
     assert evaluate.main(["--model_dir", str(run), "--data_dir", data_dir, "--out", str(out)]) == 0
 
-    metrics = json.loads((out / "metrics.json").read_text())
-    assert metrics["config"] == CONFIG and metrics["split"] == "test"
-    assert metrics["threshold"] == 0.5
+    written = json.loads((out / "metrics.json").read_text())
+    assert written["config"] == CONFIG and written["split"] == "test"
+    assert written["threshold"] == 0.5
     for key in ("accuracy", "n", "ci"):
-        assert key in metrics["macro_only"]
-    assert [(b["m_low"], b["m_high"]) for b in metrics["substructure_bins"]] == \
-        list(zip(evaluate.MASS_EDGES[:-1], evaluate.MASS_EDGES[1:]))
-    for b in metrics["substructure_bins"] + metrics["delta_chi2_bins"]:
+        assert key in written["macro_only"]
+    assert [(b["m_low"], b["m_high"]) for b in written["substructure_bins"]] == \
+        list(zip(metrics.MASS_EDGES[:-1], metrics.MASS_EDGES[1:]))
+    for b in written["substructure_bins"] + written["delta_chi2_bins"]:
         assert set(b) >= {"accuracy", "n", "ci"}
         assert (b["ci"] is None) == (b["n"] == 0)
         if b["n"]:
             assert b["ci"][0] <= b["accuracy"] <= b["ci"][1]
-    assert [b["low"] for b in metrics["delta_chi2_bins"]] == list(evaluate.DELTA_CHI2_EDGES[:-1])
-    assert metrics["delta_chi2_bins"][-1]["high"] == "inf"
-    cal = metrics["calibration"]
+    assert [b["low"] for b in written["delta_chi2_bins"]] == list(metrics.DELTA_CHI2_EDGES[:-1])
+    assert written["delta_chi2_bins"][-1]["high"] == "inf"
+    cal = written["calibration"]
     for key in ("temperature", "ece_raw", "ece_calibrated", "nll_raw", "nll_calibrated",
                 "reliability_raw", "reliability_calibrated", "fitted_on"):
         assert key in cal
     assert cal["fitted_on"]["split"] == "validation"
-    for name in metrics["plots"]:
+    for name in written["plots"]:
         assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
     # The numbers are those of the network on the test split, recomputed here independently.
     test = _load(data_dir, "test")
     p = model.predict(test["image"], verbose=0)[:, 1]
-    expected = evaluate.summarize(p, test["label"], test["m_high"], test["delta_chi2"])
-    assert metrics["n"] == len(test["label"]) == 6
-    assert metrics["accuracy"] == pytest.approx(expected["accuracy"])
-    assert metrics["macro_only"]["n"] == int((test["label"] == 0).sum())
-    assert [b["k"] for b in metrics["substructure_bins"]] == \
+    expected = metrics.summarize(p, test["label"], test["m_high"], test["delta_chi2"])
+    assert written["n"] == len(test["label"]) == 6
+    assert written["accuracy"] == pytest.approx(expected["accuracy"])
+    assert written["macro_only"]["n"] == int((test["label"] == 0).sum())
+    assert [b["k"] for b in written["substructure_bins"]] == \
         [b["k"] for b in expected["substructure_bins"]]
-    assert sum(b["n"] for b in metrics["delta_chi2_bins"]) == int(test["label"].sum())
+    assert sum(b["n"] for b in written["delta_chi2_bins"]) == int(test["label"].sum())
 
     # Temperature fitted on validation, stored with the model, and lowering the validation NLL.
     stored = json.loads((run / "calibration.json").read_text())
@@ -241,7 +241,7 @@ def test_run_config_reads_both_run_json_layouts(tmp_path):
 def test_limit_curve_counts_the_fraction_above_each_level_per_bin():
     m_high = [2e8, 3e8, 4e8, 2e9, 6e10, 1e11]
     chi2 = [10.0, 30.0, 200.0, 25.0, 99.9, 100.0]
-    curve = evaluate.limit_curve(m_high, chi2)
+    curve = metrics.limit_curve(m_high, chi2)
     assert curve["n"] == 6 and [b["n"] for b in curve["bins"]] == [3, 0, 1, 0, 0, 2]
     first, empty, third, *_, last = curve["bins"]
     assert (first["m_low"], first["m_high"]) == (1e8, 5e8)
@@ -269,7 +269,7 @@ def test_limit_fits_the_first_substructure_images_of_the_split(data_dir, tmp_pat
         assert row["m_high"] == pytest.approx(ex["m_high"])
         assert row["delta_chi2"] == pytest.approx(ex["delta_chi2"], rel=1e-5)
         assert 0 <= row["delta_chi2_marginal"] <= row["delta_chi2"] * (1 + 1e-5)
-    assert limit == {**evaluate.limit_curve([r["m_high"] for r in limit["examples"]],
+    assert limit == {**metrics.limit_curve([r["m_high"] for r in limit["examples"]],
                                             [r["delta_chi2_marginal"] for r in limit["examples"]]),
                      "examples": limit["examples"]}
 
@@ -277,7 +277,7 @@ def test_limit_fits_the_first_substructure_images_of_the_split(data_dir, tmp_pat
 def test_comparison_table_puts_networks_side_by_side():
     results = {"independent": {"val_auc": [0.5054, 0.51604], "tpr_at_fpr_0.1": [0.11, None, 0.5, 0, 1, 0.399]},
                "paired": {"val_auc": [0.5093], "tpr_at_fpr_0.1": [0.113] * 6}}
-    lines = evaluate.comparison_table(results, "arm").splitlines()
+    lines = metrics.comparison_table(results, "arm").splitlines()
     assert lines[:2] == ["epoch  independent       paired", "    0       0.5054       0.5093"]
     assert lines[2:4] == ["", "TPR % at FPR 10% per m_high bin (validation)"]  # common epochs only
     assert lines[4].split() == ["arm", "1e+08-5e+08", "5e+08-1e+09", "1e+09-5e+09", "5e+09-1e+10",

@@ -6,7 +6,7 @@ import pytest
 import tensorflow_datasets as tfds
 
 import lens_tfds
-from training import evaluate, predict, runs
+from training import evaluate, metrics, predict, runs
 
 
 @pytest.fixture(scope="module")
@@ -24,9 +24,9 @@ def test_shipped_run_is_complete_and_its_calibration_belongs_to_it(shipped):
     calibration = json.loads((shipped / "calibration.json").read_text())
     assert calibration["model_sha256"] == runs.model_digest(shipped)
     assert 0.1 < calibration["temperature"] < 10
-    metrics = json.loads((shipped / "metrics.json").read_text())
-    assert metrics["config"] == "nsub_p01" and metrics["split"] == "test"
-    assert [b["m_low"] for b in metrics["substructure_bins"]] == [1e8, 5e8, 1e9, 5e9, 1e10, 5e10]
+    written = json.loads((shipped / "metrics.json").read_text())
+    assert written["config"] == "nsub_p01" and written["split"] == "test"
+    assert [b["m_low"] for b in written["substructure_bins"]] == [1e8, 5e8, 1e9, 5e9, 1e10, 5e10]
 
 
 def test_lens_predict_without_model_dir_uses_the_shipped_network(shipped, tmp_path, capsys):
@@ -55,13 +55,13 @@ def test_lens_evaluate_without_model_dir_uses_the_shipped_network(shipped, tiny_
     assert f"using the shipped nsub_p01 network at {shipped}" in err
     # its own temperature, which matches its model.keras: nothing refitted or written into the package
     assert "fitted" not in err and calibration_file.read_bytes() == stored
-    metrics = json.loads((out / "metrics.json").read_text())
-    assert metrics["model_dir"] == str(shipped) and metrics["trained_on"] == "nsub_p01"
-    assert metrics["calibration"]["temperature"] == json.loads(stored)["temperature"]
+    written = json.loads((out / "metrics.json").read_text())
+    assert written["model_dir"] == str(shipped) and written["trained_on"] == "nsub_p01"
+    assert written["calibration"]["temperature"] == json.loads(stored)["temperature"]
     # the numbers are the shipped network's on the tiny test split
     test = tfds.as_numpy(tfds.load("substructure/single_p01", data_dir=tiny_data_dir, split="test",
                                    batch_size=-1))
     p = runs.load_model(shipped).predict(test["image"], verbose=0)[:, 1]
-    assert metrics["n"] == len(p) == len(test["label"]) > 0
-    assert metrics["accuracy"] == pytest.approx(np.mean((p > 0.5) == test["label"]))
-    assert metrics["roc_auc"] == pytest.approx(evaluate.roc_auc(p, test["label"]), abs=1e-6)
+    assert written["n"] == len(p) == len(test["label"]) > 0
+    assert written["accuracy"] == pytest.approx(np.mean((p > 0.5) == test["label"]))
+    assert written["roc_auc"] == pytest.approx(metrics.roc_auc(p, test["label"]), abs=1e-6)
