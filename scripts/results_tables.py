@@ -22,6 +22,10 @@ def _interval(ci) -> str:
     return "-" if not ci or ci[0] is None else f"{100 * ci[0]:.1f} - {100 * ci[1]:.1f}"
 
 
+def _high(edge) -> str:
+    return edge if isinstance(edge, str) else f"{edge:g}"  # JSON has no inf: the last edge is "inf"
+
+
 def tables(metrics: dict) -> str:
     """The markdown block of one metrics.json."""
     mo = metrics["macro_only"]
@@ -56,10 +60,18 @@ def tables(metrics: dict) -> str:
             lines.append(f"| {b['m_low']:.0e} - {b['m_high']:.0e} | {b['n']} | {_pct(b['frac_ge_25'])} | "
                          f"{_pct(b['frac_ge_100'])} | {_pct(known)} | "
                          f"{_pct((net.get('tpr_at_fpr') or {}).get('0.1'))} |")
+        by_chi2 = limit.get("network_by_delta_chi2_marginal")
+        if by_chi2:
+            # The same images by the evidence that no smooth model explains: where it is ample and
+            # the network still misses, the network, not the image, is the limit.
+            lines += ["", "| delta_chi2_marginal bin | n | network TPR % at FPR 1 / 5 / 10% |", "|---|---|---|"]
+            for b in by_chi2:
+                rates = " / ".join(_pct(b["tpr_at_fpr"].get(k)) for k in ("0.01", "0.05", "0.1"))
+                lines.append(f"| {b['low']:g} - {_high(b['high'])} | {b['n']} | {rates} |")
     lines += ["", "| ideal-observer delta_chi2 bin | n | accuracy % | 95% interval |", "|---|---|---|---|"]
     for b in metrics["delta_chi2_bins"]:
-        hi = b["high"] if isinstance(b["high"], str) else f"{b['high']:g}"  # JSON has no inf: "inf"
-        lines.append(f"| {b['low']:g} - {hi} | {b['n']} | {_pct(b['accuracy'])} | {_interval(b['ci'])} |")
+        lines.append(f"| {b['low']:g} - {_high(b['high'])} | {b['n']} | {_pct(b['accuracy'])} | "
+                     f"{_interval(b['ci'])} |")
     return "\n".join(lines)
 
 

@@ -257,7 +257,8 @@ def test_limit_fits_the_first_substructure_images_of_the_split(data_dir, tmp_pat
     assert evaluate.main(["--model_dir", str(run), "--data_dir", data_dir, "--split", "test",
                           "--limit", "2", "--out", str(tmp_path / "eval")]) == 0
     assert "limit 2/2" in capsys.readouterr().err  # progress
-    limit = json.loads((tmp_path / "eval" / "metrics.json").read_text())["limit"]
+    written = json.loads((tmp_path / "eval" / "metrics.json").read_text())
+    limit = written["limit"]
     import tensorflow_datasets as tfds
     from lens_tfds.example import example_seed
     stored = {int(e["seed"]): e for e in tfds.as_numpy(tfds.load(
@@ -269,9 +270,33 @@ def test_limit_fits_the_first_substructure_images_of_the_split(data_dir, tmp_pat
         assert row["m_high"] == pytest.approx(ex["m_high"])
         assert row["delta_chi2"] == pytest.approx(ex["delta_chi2"], rel=1e-5)
         assert 0 <= row["delta_chi2_marginal"] <= row["delta_chi2"] * (1 + 1e-5)
-    assert limit == {**metrics.limit_curve([r["m_high"] for r in limit["examples"]],
-                                            [r["delta_chi2_marginal"] for r in limit["examples"]]),
-                     "examples": limit["examples"]}
+        # the network on the stored image, beside the evidence no smooth model explains
+        assert row["p_substructure"] == pytest.approx(
+            float(runs.load_model(run).predict(ex["image"][None], verbose=0)[0, 1]), abs=1e-6)
+    chi2 = [r["delta_chi2_marginal"] for r in limit["examples"]]
+    assert limit == {**metrics.limit_curve([r["m_high"] for r in limit["examples"]], chi2),
+                     "examples": limit["examples"],
+                     "network_by_delta_chi2_marginal": metrics.jsonable(metrics.rates_above(
+                         [r["p_substructure"] for r in limit["examples"]], chi2,
+                         metrics.DELTA_CHI2_EDGES, written["fpr_thresholds"]))}
+
+    # Another network takes the same limit from that metrics.json without fitting again.
+    other = tmp_path / "other"
+    _save_run(other, kernel_scale=1.0, seed=1)
+    assert evaluate.main(["--model_dir", str(other), "--data_dir", data_dir, "--split", "test",
+                          "--limit_from", str(tmp_path / "eval" / "metrics.json"),
+                          "--out", str(tmp_path / "eval_other")]) == 0
+    assert "marginal ideal observer" not in capsys.readouterr().err  # nothing fitted
+    again = json.loads((tmp_path / "eval_other" / "metrics.json").read_text())["limit"]
+    assert [{k: e[k] for k in ("index", "delta_chi2_marginal")} for e in again["examples"]] == \
+        [{k: e[k] for k in ("index", "delta_chi2_marginal")} for e in limit["examples"]]
+    assert again["bins"] == limit["bins"]
+    assert [e["p_substructure"] for e in again["examples"]] != [e["p_substructure"] for e in limit["examples"]]
+    # a limit of another split is refused
+    assert evaluate.main(["--model_dir", str(other), "--data_dir", data_dir, "--split", "validation",
+                          "--limit_from", str(tmp_path / "eval" / "metrics.json"),
+                          "--out", str(tmp_path / "eval_bad")]) == 2
+    assert f"its limit is for {CONFIG} test, not {CONFIG} validation" in capsys.readouterr().err
 
 
 def test_comparison_table_puts_networks_side_by_side():

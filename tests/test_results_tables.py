@@ -23,3 +23,23 @@ def test_a_missing_run_is_one_line_and_exit_1(tmp_path, capsys):
     assert results_tables.main(["--runs", str(tmp_path / "nowhere")]) == 1
     err = capsys.readouterr().err
     assert err.startswith("results_tables: ") and "metrics.csv" in err and err.count("\n") == 1
+
+
+def test_the_limit_is_tabled_beside_the_network_per_mass_and_per_evidence_bin():
+    rates = {"0.01": 0.0, "0.05": 0.5, "0.1": 0.75}
+    metrics = {
+        "n": 8, "accuracy": 0.625, "roc_auc": 0.7, "macro_only": {"n": 4, "accuracy": 0.75, "ci": [0.3, 0.95]},
+        "substructure_bins": [{"m_low": 1e9, "m_high": 5e9, "n": 4, "accuracy": 0.5, "ci": [0.15, 0.85],
+                               "tpr_at_fpr": rates}],
+        "limit": {"n": 4, "bins": [{"m_low": 1e9, "m_high": 5e9, "n": 4, "frac_ge_25": 0.75, "frac_ge_100": 0.25}],
+                  "examples": [{"m_high": 2e9, "delta_chi2": d} for d in (10, 30, 300, 3000)],
+                  "network_by_delta_chi2_marginal": [
+                      {"low": 0.0, "high": 25.0, "n": 1, "tpr_at_fpr": {"0.01": 0.0, "0.05": 0.0, "0.1": 0.0}},
+                      {"low": 25.0, "high": "inf", "n": 3, "tpr_at_fpr": {"0.01": None, "0.05": 1 / 3, "0.1": 1.0}}]},
+        "delta_chi2_bins": [{"low": 0.0, "high": "inf", "n": 4, "accuracy": 0.5, "ci": [0.15, 0.85]}],
+    }
+    lines = results_tables.tables(metrics).splitlines()
+    assert "| 1e+09 - 5e+09 | 4 | 75.0 | 25.0 | 75.0 | 75.0 |" in lines  # limit, stored chi2 >= 25, network
+    assert "| 0 - 25 | 1 | 0.0 / 0.0 / 0.0 |" in lines
+    assert "| 25 - inf | 3 | - / 33.3 / 100.0 |" in lines
+    assert "| 0 - inf | 4 | 50.0 | 15.0 - 85.0 |" in lines

@@ -15,9 +15,11 @@ metrics.json: "config", "split", "model_dir", "trained_on", "threshold", "n", "a
 "roc_auc", "macro_only" {n, k, accuracy, ci}, "substructure_bins" [{m_low, m_high, n, k,
 accuracy, ci}], "substructure_outside_bins", "delta_chi2_bins" [{low, high, ...}] (the last
 "high" is the string "inf"), "calibration" (see calibration.calibration_report, plus
-"fitted_on"), "plots"; with --limit N also "limit" {n, bins [{m_low, m_high, n, frac_ge_25,
-frac_ge_100}], examples} (`limit_curve`). `ci` is the 95% Wilson interval [low, high]; empty bins hold n = 0 and
-null accuracy and ci. Bins are [low, high), the last one closed.
+"fitted_on"), "plots"; with --limit N (or --limit_from) also "limit" {n, bins [{m_low, m_high, n, frac_ge_25,
+frac_ge_100}], examples [{index, m_high, delta_chi2, delta_chi2_marginal, p_substructure}],
+network_by_delta_chi2_marginal [{low, high, n, tpr_at_fpr}]} (`limit_curve`, `network_on_limit`).
+`ci` is the 95% Wilson interval [low, high]; empty bins hold n = 0 and null accuracy and ci.
+Bins are [low, high), the last one closed.
 
 The numbers come from `training.metrics` (pure numpy, no files or networks), the figures from
 `training.figures`.
@@ -34,7 +36,7 @@ import numpy as np
 from training import calibration, runs
 from training.cli import fail, positive_int
 from training.figures import plot_reliability, plot_sensitivity
-from training.metrics import THRESHOLD, jsonable, limit_curve, summarize
+from training.metrics import DELTA_CHI2_EDGES, THRESHOLD, jsonable, limit_curve, rates_above, summarize
 
 METRICS_FILE = "metrics.json"
 ACCURACY_PLOT = "accuracy.png"
@@ -159,16 +161,53 @@ def marginal_limit(config: str, split: str, n: int, workers: int | None = None) 
     return curve
 
 
+def read_limit(path, config: str, split: str) -> dict:
+    """The limit curve of an earlier `--limit` evaluation (its metrics.json at `path`), recomputed
+    from its per-example delta_chi2_marginal, which depends on the images only, not the network.
+    Raises EvaluateError unless it holds a limit for the same config and split."""
+    try:
+        earlier = json.loads(Path(path).read_text())
+        examples = earlier["limit"]["examples"]
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        raise EvaluateError(f"--limit_from {path}: no limit examples there ({type(err).__name__}: "
+                            f"{err}); make one with --limit N") from None
+    if (earlier.get("config"), earlier.get("split")) != (config, split):
+        raise EvaluateError(f"--limit_from {path}: its limit is for {earlier.get('config')} "
+                            f"{earlier.get('split')}, not {config} {split}")
+    examples = [{k: e[k] for k in ("index", "m_high", "delta_chi2", "delta_chi2_marginal")}
+                for e in examples]
+    curve = limit_curve([e["m_high"] for e in examples], [e["delta_chi2_marginal"] for e in examples])
+    return {**curve, "examples": examples}
+
+
+def network_on_limit(model, config: str, split: str, curve: dict, thresholds: dict) -> dict:
+    """Returns the limit curve with the network beside it: each example's "p_substructure"
+    (the example made again from its seed) and "network_by_delta_chi2_marginal", the network's
+    true-positive rate at the split's FPR `thresholds` per DELTA_CHI2_EDGES bin of
+    delta_chi2_marginal: how much of the evidence no smooth model explains the network uses."""
+    import lens_tfds
+
+    examples = curve["examples"]
+    images = np.stack([lens_tfds.generate_example(config, split, e["index"])["image"]
+                       for e in examples]).astype(np.float32)
+    p = np.asarray(model.predict(images, verbose=0), np.float64)[:, 1]
+    examples = [{**e, "p_substructure": float(q)} for e, q in zip(examples, p)]
+    by_chi2 = rates_above(p, [e["delta_chi2_marginal"] for e in examples], DELTA_CHI2_EDGES, thresholds)
+    return {**curve, "examples": examples, "network_by_delta_chi2_marginal": by_chi2}
+
+
 def evaluate_run(model_dir, config: str | None, data_dir, split: str, out=None,
                  threshold: float = THRESHOLD, batch_size: int = 256,
                  refit_calibration: bool = False, network: str | None = None,
-                 limit: int | None = None) -> dict:
+                 limit: int | None = None, limit_from=None) -> dict:
     """Evaluate a run on a split; write metrics.json and the plots into `out`; return metrics.
 
     `model_dir` None means the shipped network `network` (default runs.DEFAULT_SHIPPED). `config`
     None means the run's own config.
     `out` None means eval/<config>; the folder actually used is metrics["out"]. `limit` N adds
-    the marginal ideal observer's limit curve on the first N substructure images (`marginal_limit`).
+    the marginal ideal observer's limit curve on the first N substructure images (`marginal_limit`),
+    `limit_from` the one of an earlier evaluation's metrics.json (`read_limit`); either way with
+    the network beside it (`network_on_limit`).
     Raises runs.RunError or EvaluateError with a message for the user.
     """
     run, description = runs.resolve_run(model_dir, network)
@@ -186,8 +225,12 @@ def evaluate_run(model_dir, config: str | None, data_dir, split: str, out=None,
                "(raw softmax; temperature scaling does not move a 0.5 threshold)"}
     metrics.update(summarize(data["probs"][:, 1], data["label"], data["m_high"],
                              data["delta_chi2"], threshold))
-    if limit:
-        metrics["limit"] = marginal_limit(config, split, min(limit, int(data["label"].sum())))
+    if limit and limit_from:
+        raise EvaluateError("give --limit or --limit_from, not both")
+    if limit or limit_from:
+        curve = (read_limit(limit_from, config, split) if limit_from
+                 else marginal_limit(config, split, min(limit, int(data["label"].sum()))))
+        metrics["limit"] = network_on_limit(model, config, split, curve, metrics["fpr_thresholds"])
     report = calibration.calibration_report(data["probs"], data["label"], cal["temperature"])
     report["fitted_on"] = cal.get("fitted_on")
     metrics["calibration"] = report
@@ -254,6 +297,9 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--limit", type=positive_int, default=None, metavar="N",
                         help="also fit the marginal ideal observer to the first N substructure "
                              "images (seconds each) and write its limit curve")
+    parser.add_argument("--limit_from", default=None, metavar="METRICS_JSON",
+                        help="the limit curve of an earlier --limit evaluation of the same config "
+                             "and split, instead of fitting again (the fit does not depend on the network)")
     parser.add_argument("--refit_calibration", action="store_true",
                         help="fit the temperature again even if RUN/calibration.json exists")
     parser.add_argument("--compare", nargs="+", metavar="METRICS_JSON", default=None,
@@ -315,7 +361,7 @@ def main(argv=None) -> int:
             raise EvaluateError(f"--threshold {args.threshold} must lie strictly between 0 and 1")
         metrics = evaluate_run(args.model_dir, args.config, args.data_dir, args.split, args.out,
                                args.threshold, args.batch_size, args.refit_calibration,
-                               args.network, args.limit)
+                               args.network, args.limit, args.limit_from)
     except (runs.RunError, EvaluateError) as err:
         return fail("lens-evaluate", err)
     except OSError as err:  # an unwritable --out, a full disk

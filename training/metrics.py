@@ -109,13 +109,26 @@ def tpr_at_fpr(p, labels, values, edges, fprs=FPRS) -> tuple[dict, list[dict]]:
     bins = []
     for low, high, inside in bin_masks(values, edges):
         pos = p[inside & (labels == 1)]
-        rates = {k: float(np.mean(pos > t)) if len(pos) and not math.isnan(t) else None
-                 for k, t in thresholds.items()}
         scores = np.concatenate([neg, pos])
         truth = np.concatenate([np.zeros(len(neg), np.int64), np.ones(len(pos), np.int64)])
-        bins.append({"low": low, "high": high, "n": int(len(pos)), "tpr_at_fpr": rates,
-                     "roc_auc": roc_auc(scores, truth)})
+        bins.append({"low": low, "high": high, "n": int(len(pos)),
+                     "tpr_at_fpr": _rates_above(pos, thresholds), "roc_auc": roc_auc(scores, truth)})
     return thresholds, bins
+
+
+def _rates_above(p_positive, thresholds: dict) -> dict:
+    """{key: fraction of p_positive above threshold} (None when there are none or no threshold)."""
+    return {k: float(np.mean(p_positive > t)) if len(p_positive) and not math.isnan(t) else None
+            for k, t in thresholds.items()}
+
+
+def rates_above(p_positive, values, edges, thresholds: dict) -> list[dict]:
+    """True-positive rates of substructure images at thresholds set elsewhere (e.g. by a whole
+    split's macro-only images, `tpr_at_fpr`), per bin of `values`: [{low, high, n, tpr_at_fpr}]."""
+    p = np.asarray(p_positive, dtype=np.float64)
+    return [{"low": low, "high": high, "n": int(inside.sum()),
+             "tpr_at_fpr": _rates_above(p[inside], thresholds)}
+            for low, high, inside in bin_masks(values, edges)]
 
 
 def comparison_table(results: dict, label: str, edges=MASS_EDGES) -> str:
