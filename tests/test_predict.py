@@ -183,3 +183,63 @@ def test_console_script_exit_status_and_clean_errors(run_dir, tmp_path):
                               str(tmp_path / "no_run"), str(tmp_path / "good.npy")],
                              capture_output=True, text=True, timeout=120)
     assert missing.returncode == 2 and "no such folder" in missing.stderr
+
+
+def _survey_image(path, shape=(151, 201), scale=predict.PIXEL_SCALE, wcs=True):
+    """A FITS image whose pixel (x, y) holds 1000 y + x, with a TAN WCS of `scale` arcsec pixels."""
+    from astropy.wcs import WCS
+    y, x = np.indices(shape)
+    header = None
+    if wcs:
+        w = WCS(naxis=2)
+        w.wcs.ctype = ["RA---TAN", "DEC--TAN"]
+        w.wcs.crval = [150.1, 2.2]
+        w.wcs.crpix = [40.0, 30.0]
+        w.wcs.cdelt = [-scale / 3600, scale / 3600]
+        header = w.to_header()
+    fits.PrimaryHDU((1000.0 * y + x).astype(np.float32), header=header).writeto(path)
+    return WCS(header) if wcs else None
+
+
+def test_a_survey_image_is_cut_around_its_centre_or_a_given_position(tmp_path):
+    w = _survey_image(tmp_path / "field.fits")
+    notes = []
+    cut = predict.read_images(tmp_path / "field.fits", notes=notes)[0, ..., 0]
+    assert cut.shape == (79, 79) and cut[39, 39] == 1000 * 75 + 100  # the central pixel (100, 75)
+    assert cut[0, 0] == 1000 * (75 - 39) + (100 - 39)  # rows and columns as stored, not flipped
+    assert "centred on pixel (100.0, 75.0)" in notes[0]
+    sky = w.pixel_to_world(150, 60)
+    cut = predict.read_images(tmp_path / "field.fits", center=(sky.ra.deg, sky.dec.deg))[0, ..., 0]
+    assert cut[39, 39] == 1000 * 60 + 150
+    with pytest.raises(predict.ImageFileError, match="does not lie inside the"):
+        predict.read_images(tmp_path / "field.fits", center=(sky.ra.deg + 0.01, sky.dec.deg))
+
+
+def test_a_survey_image_of_another_pixel_scale_or_without_a_wcs_is_refused(tmp_path):
+    _survey_image(tmp_path / "acs.fits", scale=0.05)
+    with pytest.raises(predict.ImageFileError, match='pixel scale 0.0500" x 0.0500", the networks'):
+        predict.read_images(tmp_path / "acs.fits")
+    _survey_image(tmp_path / "drizzled.fits", scale=0.06)  # within 6%: cut, with a note
+    notes = []
+    predict.read_images(tmp_path / "drizzled.fits", notes=notes)
+    assert 'training data: 0.0633"; the lens is 1.055 times as many pixels across' in notes[0]
+    _survey_image(tmp_path / "bare.fits", wcs=False)
+    with pytest.raises(predict.ImageFileError, match="without a celestial WCS"):
+        predict.read_images(tmp_path / "bare.fits")
+    np.save(tmp_path / "one.npy", _const(0.5)[0])
+    with pytest.raises(predict.ImageFileError, match="--center needs a 2-D FITS image"):
+        predict.read_images(tmp_path / "one.npy", center=(150.0, 2.0))
+    import lens_tfds
+    assert predict.PIXEL_SCALE == lens_tfds.config.get_config("nsub_p01").pixel_scale
+
+
+def test_lens_predict_classifies_the_cutout_of_a_survey_image(run_dir, tmp_path, capsys):
+    _survey_image(tmp_path / "field.fits")
+    assert predict.main(["--model_dir", str(run_dir), "--no_calibration", str(tmp_path / "field.fits")]) == 0
+    out, err = capsys.readouterr()
+    assert f"{tmp_path / 'field.fits'}: 79x79 cutout centred on pixel (100.0, 75.0)" in err
+    y, x = np.indices((79, 79))
+    expected = _sigmoid(np.mean(1000.0 * (y + 36) + (x + 61)))
+    name, index, p = out.strip().split("\t")
+    assert (name, index) == (str(tmp_path / "field.fits"), "0")
+    assert float(p) == pytest.approx(expected, abs=1e-5)

@@ -1,12 +1,18 @@
 """lens-predict: substructure probabilities for lens images in FITS or .npy files.
 
-    lens-predict [--model_dir RUN | --network NAME] [--out DIR] FILE [FILE ...]
+    lens-predict [--model_dir RUN | --network NAME] [--out DIR] [--center RA DEC] FILE [FILE ...]
     lens-predict --list
 
 Each file holds one 79 x 79 image or a stack of them ((N, 79, 79) or (N, 79, 79, 1)); FITS files
-are read from their first HDU that holds an image. Images must be in the units of the training
-data (counts/s per pixel, same pixel scale), since the network sees raw pixel values. One line per
-image goes to stdout: `file<TAB>index<TAB>p_substructure`. A bad file is reported on stderr with
+are read from their first HDU that holds an image. A larger FITS image, such as a survey cutout,
+needs a celestial WCS: the 79 x 79 pixels around --center (ICRS degrees; default the image's
+centre) are cut from it with astropy's Cutout2D, after its pixel scale is checked against the
+training data's 0.0633" (within SCALE_TOLERANCE; a warning beyond 1%). Nothing is resampled:
+interpolation smooths the noise and moves the arcs by about a subhalo's signal (docs/RESULTS.md,
+"Augmentation"). Flux units do not matter to the shipped networks, which standardise each image
+(mean 0, standard deviation 1) first; the noise relative to the arcs does, and the training
+lenses have an Einstein radius of 1" and a 0.07" PSF. One line per image goes to stdout:
+`file<TAB>index<TAB>p_substructure`. A bad file is reported on stderr with
 its name and the problem; the other files are still classified, and the exit status is 1.
 `--out DIR` also writes them to DIR/predictions.csv (a path ending in .csv is that file).
 """
@@ -23,6 +29,8 @@ from training import calibration, runs
 from training.cli import fail, positive_int
 
 IMAGE_SHAPE = (79, 79)  # models.INPUT_SHAPE[:2] (tested); not imported, so --help needs no Keras
+PIXEL_SCALE = 5.0 / 79  # arcsec, the datasets' (lens_tfds.config; tested)
+SCALE_TOLERANCE = 0.06  # relative; admits the common HST drizzle scales 0.06" (5.2% off) and 0.065"
 FITS_SUFFIXES = (".fits", ".fit", ".fts", ".fits.gz", ".fit.gz", ".fts.gz")
 EXIT_BAD_FILE = 1
 EXIT_NO_NETWORK = 2
@@ -33,17 +41,68 @@ class ImageFileError(Exception):
     """A file cannot be classified; the message names the problem (the caller adds the file)."""
 
 
-def _read_fits(path: Path) -> np.ndarray:
-    """Data of the first HDU of FITS file `path` that holds an image (≥ 2 axes)."""
+def _read_fits(path: Path):
+    """(data, header) of the first HDU of FITS file `path` that holds an image (≥ 2 axes)."""
     from astropy.io import fits
     try:
         with fits.open(path, memmap=False) as hdus:
             for hdu in hdus:
                 if hdu.is_image and hdu.data is not None and hdu.data.ndim >= 2:
-                    return np.array(hdu.data)
+                    return np.array(hdu.data), hdu.header.copy()
     except (OSError, ValueError, TypeError) as err:
         raise ImageFileError(f"not a readable FITS file ({err})") from None
     raise ImageFileError("FITS file has no image HDU with data")
+
+
+def cut_survey_image(data: np.ndarray, header, center=None) -> tuple[np.ndarray, str]:
+    """Returns (the 79 x 79 pixels of a 2-D survey image around `center`, a line saying what was
+    cut). `center` is (RA, Dec) in ICRS degrees, default the image's central pixel.
+
+    Raises ImageFileError without a celestial WCS, for a pixel scale more than SCALE_TOLERANCE
+    from PIXEL_SCALE, or when the cutout does not lie wholly inside the image.
+    """
+    import warnings
+
+    from astropy import units as u
+    from astropy.coordinates import SkyCoord
+    from astropy.nddata import Cutout2D
+    from astropy.nddata.utils import NoOverlapError, PartialOverlapError
+    from astropy.wcs import WCS, FITSFixedWarning
+    from astropy.wcs.utils import proj_plane_pixel_scales
+
+    shape = data.shape
+    if data.ndim != 2:
+        raise ImageFileError(f"shape {shape}: a survey image to cut must be 2-D")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", FITSFixedWarning)  # e.g. a date in an old format
+        wcs = WCS(header)
+    if not wcs.has_celestial:
+        raise ImageFileError(f"shape {shape} is not 79x79, and without a celestial WCS in its header "
+                             f"its pixel scale cannot be checked ({PIXEL_SCALE:.4f}\" is needed) "
+                             "nor a cutout placed")
+    wcs = wcs.celestial
+    scales = proj_plane_pixel_scales(wcs) * u.Unit(wcs.wcs.cunit[0] or "deg").to(u.arcsec)
+    if np.any(np.abs(scales / PIXEL_SCALE - 1) > SCALE_TOLERANCE):
+        raise ImageFileError(
+            f"pixel scale {scales[0]:.4f}\" x {scales[1]:.4f}\", the networks were trained on "
+            f"{PIXEL_SCALE:.4f}\" pixels (within {100 * SCALE_TOLERANCE:g}% is accepted); drizzle "
+            "the exposures to that scale")
+    if center is None:
+        position = ((shape[1] - 1) / 2, (shape[0] - 1) / 2)
+    else:
+        position = SkyCoord(center[0], center[1], unit="deg", frame="icrs")
+    try:
+        cut = Cutout2D(data, position, IMAGE_SHAPE, wcs=wcs, mode="strict")
+    except (NoOverlapError, PartialOverlapError, ValueError):
+        where = "its centre" if center is None else f"RA, Dec = {center[0]:.6f}, {center[1]:.6f}"
+        raise ImageFileError(f"the 79x79 cutout at {where} does not lie inside the {shape} image") from None
+    sky = wcs.pixel_to_world(*cut.center_original)
+    note = (f"79x79 cutout centred on pixel ({cut.center_original[0]:.1f}, {cut.center_original[1]:.1f}), "
+            f"RA, Dec = {sky.ra.deg:.6f}, {sky.dec.deg:.6f}; pixel scale {scales[0]:.4f}\" x {scales[1]:.4f}\"")
+    if np.any(np.abs(scales / PIXEL_SCALE - 1) > 0.01):
+        note += (f" (training data: {PIXEL_SCALE:.4f}\"; the lens is {PIXEL_SCALE / scales.mean():.3f} "
+                 "times as many pixels across)")
+    return np.array(cut.data), note
 
 
 def _read_npy(path: Path) -> np.ndarray:
@@ -54,10 +113,12 @@ def _read_npy(path: Path) -> np.ndarray:
         raise ImageFileError(f"not a readable .npy array ({err})") from None
 
 
-def read_images(path) -> np.ndarray:
+def read_images(path, center=None, notes: list | None = None) -> np.ndarray:
     """Images of one file as a float32 stack (N, 79, 79, 1).
 
-    Accepts (79, 79), (79, 79, 1), (N, 79, 79) and (N, 79, 79, 1) arrays of real numbers. Raises
+    Accepts (79, 79), (79, 79, 1), (N, 79, 79) and (N, 79, 79, 1) arrays of real numbers, and a
+    larger 2-D FITS image with a celestial WCS, from which `cut_survey_image` cuts 79 x 79 around
+    `center` (RA, Dec degrees; default its centre; what it cut is appended to `notes`). Raises
     ImageFileError (message without the file name) for a missing file, an unknown suffix, an
     unreadable or non-image file, a wrong shape, or NaN / inf pixels.
     """
@@ -67,14 +128,21 @@ def read_images(path) -> np.ndarray:
     if not path.is_file():
         raise ImageFileError("not a regular file")
     name = path.name.lower()
+    header = None
     if name.endswith(FITS_SUFFIXES):
-        data = _read_fits(path)
+        data, header = _read_fits(path)
     elif name.endswith(".npy"):
         data = _read_npy(path)
     else:
         raise ImageFileError(f"unsupported file type (want {', '.join(FITS_SUFFIXES)} or .npy)")
     if data.dtype.kind not in "biuf":
         raise ImageFileError(f"holds {data.dtype} values, not real numbers")
+    if header is not None and data.ndim == 2 and (center is not None or data.shape != IMAGE_SHAPE):
+        data, note = cut_survey_image(data, header, center)
+        if notes is not None:
+            notes.append(note)
+    elif center is not None:
+        raise ImageFileError("--center needs a 2-D FITS image with a celestial WCS")
     shape = data.shape
     if shape[-1:] == (1,) and shape[-3:-1] == IMAGE_SHAPE:
         data = data[..., 0]  # drop a trailing channel axis
@@ -126,6 +194,9 @@ def _parser() -> argparse.ArgumentParser:
                              "p_substructure (a path ending in .csv is that file)")
     parser.add_argument("--no_calibration", action="store_true",
                         help="ignore RUN/calibration.json and print the raw softmax probability")
+    parser.add_argument("--center", nargs=2, type=float, default=None, metavar=("RA", "DEC"),
+                        help="cut 79x79 pixels around this position (ICRS degrees) from each FITS "
+                             "image with a celestial WCS (default for a larger image: its centre)")
     parser.add_argument("--batch_size", type=positive_int, default=256)
     return parser
 
@@ -180,8 +251,11 @@ def main(argv=None) -> int:
     # Read every file first: bad ones are reported at once, and no network is loaded if all are.
     stacks, failed = [], 0
     for name in args.files:
+        notes = []
         try:
-            stacks.append((name, read_images(name)))
+            stacks.append((name, read_images(name, args.center, notes)))
+            for note in notes:
+                print(f"lens-predict: {name}: {note}", file=sys.stderr)
         except ImageFileError as err:
             print(f"lens-predict: {name}: {err}", file=sys.stderr)
             failed += 1
