@@ -37,9 +37,9 @@ def test_lens_predict_without_model_dir_uses_the_shipped_network(shipped, tmp_pa
     assert "using the shipped nsub_p01 network" in captured.err
     p = [float(line.split("\t")[2]) for line in captured.out.splitlines()]
     assert len(p) == 4 and all(0.0 <= v <= 1.0 for v in p)
-    # one known prediction of the shipped model.keras (sha256 b7dc0831...): test image 1, m_high
-    # 4.7e8 M_sun, raw softmax 0.79834 at T = 1.1518; a newly shipped network must update it
-    assert p[1] == pytest.approx(0.767570, abs=1e-4)
+    # one known prediction of the shipped model.keras (sha256 1d706127...): test image 1, m_high
+    # 4.7e8 M_sun, raw softmax 0.66493 at T = 1.2275; a newly shipped network must update it
+    assert p[1] == pytest.approx(0.636058, abs=1e-4)
     # the same numbers as the network itself, through the stored temperature
     t = json.loads((shipped / "calibration.json").read_text())["temperature"]
     expected = predict.predict_probabilities(runs.load_model(shipped), images[..., None], t)
