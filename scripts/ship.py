@@ -29,9 +29,6 @@ class ShipError(Exception):
 def ship(run: Path, data_dir: str, dest: Path | None = None, allow_unfinished: bool = False) -> Path:
     """Writes the shipped folder of `run` at `dest` (default training/shipped/<config>); returns
     dest. Raises ShipError (or runs.RunError) with a message for the user."""
-    import keras
-
-    import models  # noqa: F401  registers the project's layers
     from training import evaluate, runs
 
     run, _ = runs.resolve_run(str(run))
@@ -47,8 +44,7 @@ def ship(run: Path, data_dir: str, dest: Path | None = None, allow_unfinished: b
     shutil.rmtree(stage, ignore_errors=True)
     stage.mkdir(parents=True)
     try:
-        runs.load_model(run)  # checks the shapes before anything is written
-        keras.models.load_model(run / runs.MODEL_FILE, compile=False).save(stage / runs.MODEL_FILE)
+        runs.load_model(run, compile=False).save(stage / runs.MODEL_FILE)
         shutil.copyfile(run / runs.RUN_FILE, stage / runs.RUN_FILE)
         metrics = evaluate.evaluate_run(str(stage), None, data_dir, "test", out=stage / "eval")
         metrics.update(model_dir=str(dest), out=str(dest))

@@ -41,7 +41,7 @@ from training.metrics import DELTA_CHI2_EDGES, THRESHOLD, jsonable, limit_curve,
 METRICS_FILE = "metrics.json"
 ACCURACY_PLOT = "accuracy.png"
 RELIABILITY_PLOT = "reliability.png"
-_FEATURES = ("image", "label", "m_high", "delta_chi2")
+_FEATURES = ("image", "label", "m_high", "delta_chi2", "seed")
 
 
 class EvaluateError(Exception):
@@ -53,7 +53,8 @@ class EvaluateError(Exception):
 def predict_split(model, config: str, data_dir, split: str, batch_size: int = 256) -> dict:
     """Softmax outputs and truth for every example of a split, in the dataset's stored order.
 
-    Returns {"probs": (N, 2), "label": (N,), "m_high": (N,), "delta_chi2": (N,)} as numpy.
+    Returns {"probs": (N, 2), "label": (N,), "m_high": (N,), "delta_chi2": (N,), "seed": (N,)}
+    as numpy.
     Raises EvaluateError when the split cannot be loaded.
     """
     import tensorflow as tf
@@ -72,10 +73,10 @@ def predict_split(model, config: str, data_dir, split: str, batch_size: int = 25
     # Keep only fixed-shape features: the ragged subhalo catalogues cannot be batched.
     ds = ds.map(lambda ex: {k: ex[k] for k in _FEATURES}).batch(batch_size)
     ds = ds.prefetch(tf.data.AUTOTUNE)
-    out = {k: [] for k in ("probs", "label", "m_high", "delta_chi2")}
+    out = {k: [] for k in ("probs", *_FEATURES[1:])}
     for batch in tfds.as_numpy(ds):
         out["probs"].append(np.asarray(model.predict_on_batch(batch["image"]), np.float64))
-        for k in ("label", "m_high", "delta_chi2"):
+        for k in _FEATURES[1:]:
             out[k].append(batch[k])
     if not out["label"]:
         raise EvaluateError(f"substructure/{config} split {split!r} is empty")
@@ -180,18 +181,20 @@ def read_limit(path, config: str, split: str) -> dict:
     return {**curve, "examples": examples}
 
 
-def network_on_limit(model, config: str, split: str, curve: dict, thresholds: dict) -> dict:
-    """Returns the limit curve with the network beside it: each example's "p_substructure"
-    (the example made again from its seed) and "network_by_delta_chi2_marginal", the network's
-    true-positive rate at the split's FPR `thresholds` per DELTA_CHI2_EDGES bin of
-    delta_chi2_marginal: how much of the evidence no smooth model explains the network uses."""
-    import lens_tfds
+def network_on_limit(curve: dict, data: dict, split: str, thresholds: dict) -> dict:
+    """Returns the limit curve with the network beside it: each example's "p_substructure",
+    taken from `predict_split`'s `data` of the same split by seed, and
+    "network_by_delta_chi2_marginal", the network's true-positive rate at the split's FPR
+    `thresholds` per DELTA_CHI2_EDGES bin of delta_chi2_marginal: how much of the evidence no
+    smooth model explains the network uses. Raises EvaluateError for an example not in `data`."""
+    from lens_tfds.example import example_seed
 
-    examples = curve["examples"]
-    images = np.stack([lens_tfds.generate_example(config, split, e["index"])["image"]
-                       for e in examples]).astype(np.float32)
-    p = np.asarray(model.predict(images, verbose=0), np.float64)[:, 1]
-    examples = [{**e, "p_substructure": float(q)} for e, q in zip(examples, p)]
+    p_of_seed = dict(zip(data["seed"].tolist(), data["probs"][:, 1].tolist()))
+    try:
+        p = [p_of_seed[example_seed(split, e["index"])] for e in curve["examples"]]
+    except KeyError:
+        raise EvaluateError(f"the limit's examples are not all in this {split} split (a smaller build?)") from None
+    examples = [{**e, "p_substructure": q} for e, q in zip(curve["examples"], p)]
     by_chi2 = rates_above(p, [e["delta_chi2_marginal"] for e in examples], DELTA_CHI2_EDGES, thresholds)
     return {**curve, "examples": examples, "network_by_delta_chi2_marginal": by_chi2}
 
@@ -216,6 +219,9 @@ def evaluate_run(model_dir, config: str | None, data_dir, split: str, out=None,
     config = config or trained_on
     if config is None:
         raise EvaluateError(f"{run / runs.RUN_FILE} names no config; pass --config")
+    if limit and limit_from:
+        raise EvaluateError("give --limit or --limit_from, not both")
+    earlier = read_limit(limit_from, config, split) if limit_from else None
     model = runs.load_model(run)
     cal = ensure_temperature(run, model, trained_on or config, data_dir, batch_size,
                              refit_calibration)
@@ -225,12 +231,9 @@ def evaluate_run(model_dir, config: str | None, data_dir, split: str, out=None,
                "(raw softmax; temperature scaling does not move a 0.5 threshold)"}
     metrics.update(summarize(data["probs"][:, 1], data["label"], data["m_high"],
                              data["delta_chi2"], threshold))
-    if limit and limit_from:
-        raise EvaluateError("give --limit or --limit_from, not both")
-    if limit or limit_from:
-        curve = (read_limit(limit_from, config, split) if limit_from
-                 else marginal_limit(config, split, min(limit, int(data["label"].sum()))))
-        metrics["limit"] = network_on_limit(model, config, split, curve, metrics["fpr_thresholds"])
+    if limit or earlier:
+        curve = earlier or marginal_limit(config, split, min(limit, int(data["label"].sum())))
+        metrics["limit"] = network_on_limit(curve, data, split, metrics["fpr_thresholds"])
     report = calibration.calibration_report(data["probs"], data["label"], cal["temperature"])
     report["fitted_on"] = cal.get("fitted_on")
     metrics["calibration"] = report

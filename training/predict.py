@@ -55,7 +55,7 @@ def _read_fits(path: Path):
 
 
 def cut_survey_image(data: np.ndarray, header, center=None) -> tuple[np.ndarray, str]:
-    """Returns (the 79 x 79 pixels of a 2-D survey image around `center`, a line saying what was
+    """Returns (the 79 x 79 pixels of 2-D survey image `data` around `center`, a line saying what was
     cut). `center` is (RA, Dec) in ICRS degrees, default the image's central pixel.
 
     Raises ImageFileError without a celestial WCS, for a pixel scale more than SCALE_TOLERANCE
@@ -71,8 +71,6 @@ def cut_survey_image(data: np.ndarray, header, center=None) -> tuple[np.ndarray,
     from astropy.wcs.utils import proj_plane_pixel_scales
 
     shape = data.shape
-    if data.ndim != 2:
-        raise ImageFileError(f"shape {shape}: a survey image to cut must be 2-D")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", FITSFixedWarning)  # e.g. a date in an old format
         wcs = WCS(header)
@@ -82,7 +80,8 @@ def cut_survey_image(data: np.ndarray, header, center=None) -> tuple[np.ndarray,
                              "nor a cutout placed")
     wcs = wcs.celestial
     scales = proj_plane_pixel_scales(wcs) * u.Unit(wcs.wcs.cunit[0] or "deg").to(u.arcsec)
-    if np.any(np.abs(scales / PIXEL_SCALE - 1) > SCALE_TOLERANCE):
+    off = np.abs(scales / PIXEL_SCALE - 1).max()
+    if off > SCALE_TOLERANCE:
         raise ImageFileError(
             f"pixel scale {scales[0]:.4f}\" x {scales[1]:.4f}\", the networks were trained on "
             f"{PIXEL_SCALE:.4f}\" pixels (within {100 * SCALE_TOLERANCE:g}% is accepted); drizzle "
@@ -99,7 +98,7 @@ def cut_survey_image(data: np.ndarray, header, center=None) -> tuple[np.ndarray,
     sky = wcs.pixel_to_world(*cut.center_original)
     note = (f"79x79 cutout centred on pixel ({cut.center_original[0]:.1f}, {cut.center_original[1]:.1f}), "
             f"RA, Dec = {sky.ra.deg:.6f}, {sky.dec.deg:.6f}; pixel scale {scales[0]:.4f}\" x {scales[1]:.4f}\"")
-    if np.any(np.abs(scales / PIXEL_SCALE - 1) > 0.01):
+    if off > 0.01:
         note += (f" (training data: {PIXEL_SCALE:.4f}\"; the lens is {PIXEL_SCALE / scales.mean():.3f} "
                  "times as many pixels across)")
     return np.array(cut.data), note

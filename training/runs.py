@@ -99,9 +99,9 @@ def model_digest(run: Path) -> str:
     return hashlib.sha256((Path(run) / MODEL_FILE).read_bytes()).hexdigest()
 
 
-def load_model(run: Path):
+def load_model(run: Path, compile: bool = True):
     """The keras.Model of `RUN/model.keras`, checked to map models.INPUT_SHAPE images to
-    models.NUM_CLASSES outputs.
+    models.NUM_CLASSES outputs; with compile=False, without its optimizer state.
 
     Raises RunError when the file cannot be loaded or has the wrong shape.
     """
@@ -113,7 +113,7 @@ def load_model(run: Path):
     import models  # registers the project's custom layers before deserialising
     path = Path(run) / MODEL_FILE
     try:
-        model = keras.models.load_model(path)
+        model = keras.models.load_model(path, compile=compile)
     except Exception as err:  # keras raises many types; any of them means "unusable file"
         raise RunError(f"{path}: cannot load the network ({type(err).__name__}: {err})") from None
     in_shape, out_shape = tuple(model.input_shape[1:]), tuple(model.output_shape[1:])
