@@ -25,13 +25,15 @@ INIT = keras.initializers.GlorotNormal  # the paper's "normal Xavier"
 class Standardize(layers.Layer):
     """Per-image standardisation: (x - mean(x)) / std(x) over each image's pixels.
 
-    Why inside the model and why per image: raw images are counts/s of order 1e-4..1e-2, far
-    from the unit scale that Glorot weights and Adam's default step assume, and their overall
+    Why inside the model and why per image: raw images are counts/s on a scale set by the
+    source brightness, far from the unit scale that Glorot weights and Adam's default step
+    assume (and 250 times apart between builders 1.x and 2.0.0), and their overall
     brightness changes from lens to lens while the noise level is set relative to the arc
     signal. Standardising each image makes the network see contrast, not absolute flux, with no
     statistic taken from a training set, so a saved model takes raw images from any source.
     (`tf.image.per_image_standardization` is not used: it floors the std at 1/sqrt(pixels),
-    about 0.013, larger than these images' std, so it would silently become a fixed scale.)
+    about 0.013, larger than a dim image's std (nsub_p01_dim), so there it would silently
+    become a fixed scale.)
     """
 
     def __init__(self, epsilon: float = 1e-12, **kwargs):
