@@ -212,6 +212,13 @@ def main(argv=None) -> int:
     p.add_argument("--fit_args", default="", help="extra lens-fit arguments, e.g. '--cpu_replicas 2'")
     p.add_argument("--ship", type=Path, metavar="DIR",
                    help="ship each finished network into DIR/<config> (e.g. training/shipped)")
+    argv = list(sys.argv[1:] if argv is None else argv)
+    # argparse takes a value that starts with "--" for an option: `--fit_args "--xla"` would
+    # fail, so the value after --fit_args is attached to it.
+    for i in range(len(argv) - 1):
+        if argv[i] == "--fit_args":
+            argv[i:i + 2] = [f"--fit_args={argv[i + 1]}"]
+            break
     args = p.parse_args(argv)
     study = Study(args.work, study_schedule(args.fit_args), args.ship)
     logs = args.work / "logs"

@@ -98,6 +98,11 @@ def test_a_run_of_another_schedule_is_reported_and_left_alone(tmp_path):
     # The same run is the study's when the study asks for its schedule.
     assert reproduce.Study(tmp_path, reproduce.study_schedule("--epochs 25 --fine_tune_epochs 5 --xla")
                            ).fit_done("nsub_p01")
+    # --fit_args takes a value that starts with "--" as its own next argument, as a shell gives it.
+    result = subprocess.run(cmd + ["--status", "--fit_args", "--epochs 25 --fine_tune_epochs 5 --xla"],
+                            capture_output=True, text=True, timeout=60)
+    assert result.returncode == 0, result.stderr
+    assert "nsub_p01         build done, fit done, evaluate done" in result.stdout
 
 
 def test_with_ship_a_network_is_shipped_once_its_run_is_done(tmp_path):
