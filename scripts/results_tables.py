@@ -4,7 +4,8 @@
     python scripts/results_tables.py --runs runs/a runs/b     # training curves side by side
 
 For each file: overall accuracy, ROC AUC, macro-only accuracy, calibration, then one table per
-m_high bin and one per ideal-observer delta_chi2 bin (accuracy %, 95% Wilson interval). Numbers
+m_high bin and one per ideal-observer delta_chi2 bin (accuracy %, 95% Wilson interval, TPR at
+fixed FPR). Numbers
 are printed as measured; nothing is typed in by hand.
 """
 from __future__ import annotations
@@ -68,10 +69,12 @@ def tables(metrics: dict) -> str:
             for b in by_chi2:
                 rates = " / ".join(_pct(b["tpr_at_fpr"].get(k)) for k in ("0.01", "0.05", "0.1"))
                 lines.append(f"| {b['low']:g} - {_high(b['high'])} | {b['n']} | {rates} |")
-    lines += ["", "| ideal-observer delta_chi2 bin | n | accuracy % | 95% interval |", "|---|---|---|---|"]
+    lines += ["", "| ideal-observer delta_chi2 bin | n | accuracy % | 95% interval | TPR % at FPR 1 / 5 / 10% |",
+              "|---|---|---|---|---|"]
     for b in metrics["delta_chi2_bins"]:
+        rates = " / ".join(_pct((b.get("tpr_at_fpr") or {}).get(k)) for k in ("0.01", "0.05", "0.1"))
         lines.append(f"| {b['low']:g} - {_high(b['high'])} | {b['n']} | {_pct(b['accuracy'])} | "
-                     f"{_interval(b['ci'])} |")
+                     f"{_interval(b['ci'])} | {rates} |")
     return "\n".join(lines)
 
 

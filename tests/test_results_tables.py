@@ -36,10 +36,11 @@ def test_the_limit_is_tabled_beside_the_network_per_mass_and_per_evidence_bin():
                   "network_by_delta_chi2_marginal": [
                       {"low": 0.0, "high": 25.0, "n": 1, "tpr_at_fpr": {"0.01": 0.0, "0.05": 0.0, "0.1": 0.0}},
                       {"low": 25.0, "high": "inf", "n": 3, "tpr_at_fpr": {"0.01": None, "0.05": 1 / 3, "0.1": 1.0}}]},
-        "delta_chi2_bins": [{"low": 0.0, "high": "inf", "n": 4, "accuracy": 0.5, "ci": [0.15, 0.85]}],
+        "delta_chi2_bins": [{"low": 0.0, "high": "inf", "n": 4, "accuracy": 0.5, "ci": [0.15, 0.85],
+                             "tpr_at_fpr": {"0.01": 0.25, "0.05": 0.5, "0.1": None}}],
     }
     lines = results_tables.tables(metrics).splitlines()
     assert "| 1e+09 - 5e+09 | 4 | 75.0 | 25.0 | 75.0 | 75.0 |" in lines  # limit, stored chi2 >= 25, network
     assert "| 0 - 25 | 1 | 0.0 / 0.0 / 0.0 |" in lines
     assert "| 25 - inf | 3 | - / 33.3 / 100.0 |" in lines
-    assert "| 0 - inf | 4 | 50.0 | 15.0 - 85.0 |" in lines
+    assert "| 0 - inf | 4 | 50.0 | 15.0 - 85.0 | 25.0 / 50.0 / - |" in lines
