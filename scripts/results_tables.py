@@ -1,6 +1,7 @@
 """Markdown tables of lens-evaluate results, as docs/RESULTS.md shows them.
 
     python scripts/results_tables.py eval/nsub_p01/metrics.json [more metrics.json ...]
+    python scripts/results_tables.py --side_by_side eval/nsub_p01/metrics.json eval/nsub_p33/metrics.json
     python scripts/results_tables.py --runs runs/a runs/b     # training curves side by side
 
 For each file: overall accuracy, ROC AUC, macro-only accuracy, calibration, then one table per
@@ -12,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 
 
@@ -78,6 +80,26 @@ def tables(metrics: dict) -> str:
     return "\n".join(lines)
 
 
+def side_by_side(named: dict) -> str:
+    """The markdown table of several metrics.json ({label: metrics}) per m_high bin: accuracy at
+    the threshold and TPR at FPR 10% of each, with their macro-only accuracy and ROC AUC."""
+    first = next(iter(named.values()))
+    head = " | ".join(f"{n} acc % | {n} TPR % at FPR 10%" for n in named)
+    lines = [f"| m_high bin (M_sun) | n | {head} |", "|---|---|" + "---|---|" * len(named)]
+    def count(ns) -> str:  # one n where the splits agree (the same truths), else each
+        return str(ns[0]) if len(set(ns)) == 1 else " / ".join(map(str, ns))
+
+    lines.append(f"| macro-only | {count([m['macro_only']['n'] for m in named.values()])} | " + " | ".join(
+        f"{_pct(m['macro_only']['accuracy'])} | -" for m in named.values()) + " |")
+    for i, b in enumerate(first["substructure_bins"]):
+        cells = [m["substructure_bins"][i] for m in named.values()]
+        lines.append(f"| {b['m_low']:.0e} - {b['m_high']:.0e} | {count([c['n'] for c in cells])} | " + " | ".join(
+            f"{_pct(c['accuracy'])} | {_pct((c.get('tpr_at_fpr') or {}).get('0.1'))}" for c in cells) + " |")
+    lines.append(f"| ROC AUC | {count([m['n'] for m in named.values()])} | " + " | ".join(
+        f"{m['roc_auc']:.3f} | -" for m in named.values()) + " |")
+    return "\n".join(lines)
+
+
 def curves(runs: list[str]) -> str:
     """The markdown table of validation accuracy and loss per epoch of several lens-fit runs
     (their metrics.csv), over the epochs that all of them have finished."""
@@ -101,6 +123,8 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("metrics", nargs="*", help="metrics.json files written by lens-evaluate")
     parser.add_argument("--runs", nargs="+", default=[], help="lens-fit run folders: their curves side by side")
+    parser.add_argument("--side_by_side", action="store_true",
+                        help="one table of the metrics files side by side, each named by its folder")
     args = parser.parse_args(argv)
     if args.runs:
         try:
@@ -108,13 +132,21 @@ def main(argv=None) -> int:
         except (OSError, KeyError, ValueError) as err:
             print(f"results_tables: {err}", file=sys.stderr)
             return 1
+    named = {}
     for path in args.metrics:
         try:
             with open(path) as f:
-                metrics = json.load(f)
+                named[os.path.basename(os.path.dirname(os.path.abspath(path)))] = json.load(f)
         except (OSError, ValueError) as err:
             print(f"results_tables: {path}: {err}", file=sys.stderr)
             return 1
+    if args.side_by_side:
+        if len(named) != len(args.metrics):
+            print("results_tables: --side_by_side needs files in folders of distinct names", file=sys.stderr)
+            return 1
+        print(side_by_side(named))
+        return 0
+    for path, metrics in zip(args.metrics, named.values()):
         print(f"### {metrics.get('config', path)}\n\n{tables(metrics)}\n")
     return 0
 

@@ -44,3 +44,26 @@ def test_the_limit_is_tabled_beside_the_network_per_mass_and_per_evidence_bin():
     assert "| 0 - 25 | 1 | 0.0 / 0.0 / 0.0 |" in lines
     assert "| 25 - inf | 3 | - / 33.3 / 100.0 |" in lines
     assert "| 0 - inf | 4 | 50.0 | 15.0 - 85.0 | 25.0 / 50.0 / - |" in lines
+
+
+def test_evaluations_side_by_side_are_named_by_their_folders(tmp_path, capsys):
+    import json
+
+    def metrics(acc, tpr, n):
+        return {"n": 2 * n, "roc_auc": acc, "macro_only": {"n": n, "accuracy": 1 - acc},
+                "substructure_bins": [{"m_low": 1e10, "m_high": 5e10, "n": n, "accuracy": acc,
+                                       "tpr_at_fpr": {"0.1": tpr}}]}
+
+    for name, m in (("p01", metrics(0.75, 0.5, 4)), ("p33", metrics(0.5, None, 8))):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "metrics.json").write_text(json.dumps(m))
+    files = [str(tmp_path / n / "metrics.json") for n in ("p01", "p33")]
+    assert results_tables.main(["--side_by_side", *files]) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert lines[0] == ("| m_high bin (M_sun) | n | p01 acc % | p01 TPR % at FPR 10% | p33 acc % | "
+                        "p33 TPR % at FPR 10% |")
+    assert lines[2:] == ["| macro-only | 4 / 8 | 25.0 | - | 50.0 | - |",
+                         "| 1e+10 - 5e+10 | 4 / 8 | 75.0 | 50.0 | 50.0 | - |",
+                         "| ROC AUC | 8 / 16 | 0.750 | - | 0.500 | - |"]
+    assert results_tables.main(["--side_by_side", files[0], files[0]]) == 1  # two columns, one name
+    assert "distinct names" in capsys.readouterr().err
