@@ -29,6 +29,17 @@ def test_shipped_run_is_complete_and_its_calibration_belongs_to_it(shipped):
     assert [b["m_low"] for b in written["substructure_bins"]] == [1e8, 5e8, 1e9, 5e9, 1e10, 5e10]
 
 
+@pytest.mark.parametrize("name", runs.shipped_networks())
+def test_every_shipped_network_is_its_configs_complete_and_small(name):
+    run = runs.shipped_dir(name)
+    assert runs.run_config(run) == name
+    assert (run / runs.MODEL_FILE).stat().st_size < 1_000_000
+    calibration = json.loads((run / "calibration.json").read_text())
+    assert calibration["model_sha256"] == runs.model_digest(run)
+    written = json.loads((run / "metrics.json").read_text())
+    assert written["config"] == name and written["split"] == "test" and written["n"] == 10_000
+
+
 def test_lens_predict_without_model_dir_uses_the_shipped_network(shipped, tmp_path, capsys):
     images = np.stack([lens_tfds.generate_example("nsub_p01", "test", i)["image"][..., 0] for i in range(4)])
     np.save(tmp_path / "four.npy", images)
