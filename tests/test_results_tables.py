@@ -1,4 +1,5 @@
 """scripts/results_tables.py: tables printed from what lens-evaluate and lens-fit wrote."""
+import json
 import sys
 from pathlib import Path
 
@@ -47,8 +48,6 @@ def test_the_limit_is_tabled_beside_the_network_per_mass_and_per_evidence_bin():
 
 
 def test_evaluations_side_by_side_are_named_by_their_folders(tmp_path, capsys):
-    import json
-
     def metrics(acc, tpr, n):
         return {"n": 2 * n, "roc_auc": acc, "macro_only": {"n": n, "accuracy": 1 - acc},
                 "substructure_bins": [{"m_low": 1e10, "m_high": 5e10, "n": n, "accuracy": acc,
