@@ -82,7 +82,8 @@ def tables(metrics: dict) -> str:
 
 def side_by_side(named: dict) -> str:
     """The markdown table of several metrics.json ({label: metrics}) per m_high bin: accuracy at
-    the threshold and TPR at FPR 10% of each, with their macro-only accuracy and ROC AUC."""
+    the threshold and TPR at FPR 10% of each, with their macro-only accuracy and ROC AUC; then,
+    for those with a `limit`, its fractions per bin side by side."""
     first = next(iter(named.values()))
     head = " | ".join(f"{n} acc % | {n} TPR % at FPR 10%" for n in named)
     lines = [f"| m_high bin (M_sun) | n | {head} |", "|---|---|" + "---|---|" * len(named)]
@@ -97,6 +98,14 @@ def side_by_side(named: dict) -> str:
             f"{_pct(c['accuracy'])} | {_pct((c.get('tpr_at_fpr') or {}).get('0.1'))}" for c in cells) + " |")
     lines.append(f"| ROC AUC | {count([m['n'] for m in named.values()])} | " + " | ".join(
         f"{m['roc_auc']:.3f} | -" for m in named.values()) + " |")
+    limits = {n: m["limit"] for n, m in named.items() if m.get("limit")}
+    if limits:  # the marginal ideal observer of those that ran it, side by side
+        head = " | ".join(f"{n} delta_chi2_marginal >= 25 % | >= 100 %" for n in limits)
+        lines += ["", f"| m_high bin (M_sun) | limit n | {head} |", "|---|---|" + "---|---|" * len(limits)]
+        for i, b in enumerate(next(iter(limits.values()))["bins"]):
+            cells = [lim["bins"][i] for lim in limits.values()]
+            lines.append(f"| {b['m_low']:.0e} - {b['m_high']:.0e} | {count([c['n'] for c in cells])} | " +
+                         " | ".join(f"{_pct(c['frac_ge_25'])} | {_pct(c['frac_ge_100'])}" for c in cells) + " |")
     return "\n".join(lines)
 
 

@@ -53,7 +53,9 @@ def test_evaluations_side_by_side_are_named_by_their_folders(tmp_path, capsys):
                 "substructure_bins": [{"m_low": 1e10, "m_high": 5e10, "n": n, "accuracy": acc,
                                        "tpr_at_fpr": {"0.1": tpr}}]}
 
-    for name, m in (("p01", metrics(0.75, 0.5, 4)), ("p33", metrics(0.5, None, 8))):
+    with_limit = {**metrics(0.75, 0.5, 4), "limit": {"n": 3, "bins": [
+        {"m_low": 1e10, "m_high": 5e10, "n": 3, "frac_ge_25": 2 / 3, "frac_ge_100": None}]}}
+    for name, m in (("p01", with_limit), ("p33", metrics(0.5, None, 8))):
         (tmp_path / name).mkdir()
         (tmp_path / name / "metrics.json").write_text(json.dumps(m))
     files = [str(tmp_path / n / "metrics.json") for n in ("p01", "p33")]
@@ -61,8 +63,11 @@ def test_evaluations_side_by_side_are_named_by_their_folders(tmp_path, capsys):
     lines = capsys.readouterr().out.strip().splitlines()
     assert lines[0] == ("| m_high bin (M_sun) | n | p01 acc % | p01 TPR % at FPR 10% | p33 acc % | "
                         "p33 TPR % at FPR 10% |")
-    assert lines[2:] == ["| macro-only | 4 / 8 | 25.0 | - | 50.0 | - |",
-                         "| 1e+10 - 5e+10 | 4 / 8 | 75.0 | 50.0 | 50.0 | - |",
-                         "| ROC AUC | 8 / 16 | 0.750 | - | 0.500 | - |"]
+    assert lines[2:5] == ["| macro-only | 4 / 8 | 25.0 | - | 50.0 | - |",
+                          "| 1e+10 - 5e+10 | 4 / 8 | 75.0 | 50.0 | 50.0 | - |",
+                          "| ROC AUC | 8 / 16 | 0.750 | - | 0.500 | - |"]
+    # the limit of the one that ran it
+    assert lines[6] == "| m_high bin (M_sun) | limit n | p01 delta_chi2_marginal >= 25 % | >= 100 % |"
+    assert lines[8:] == ["| 1e+10 - 5e+10 | 3 | 66.7 | - |"]
     assert results_tables.main(["--side_by_side", files[0], files[0]]) == 1  # two columns, one name
     assert "distinct names" in capsys.readouterr().err
