@@ -38,10 +38,10 @@ def facts(config_name: str, n: int) -> dict:
         lens = {k: float(v) for k, v in ex["lens"].items()}
         arcs = noise.arc_pixels(cfg, lens, clean)
         # Other readings of the paper's "mean signal in the Einstein ring/arcs", against the spec's.
-        annulus = placement.annulus_mask(cfg, lens)
-        readings = {"the whole annulus": clean[annulus].mean() / clean[arcs].mean(),
+        annulus, spec_mean = placement.annulus_mask(cfg, lens), clean[arcs].mean()
+        readings = {"the whole annulus": clean[annulus].mean() / spec_mean,
                     "annulus pixels above 1% of its maximum":
-                        clean[annulus & (clean > 0.01 * clean[annulus].max())].mean() / clean[arcs].mean()}
+                        clean[annulus & (clean > 0.01 * clean[annulus].max())].mean() / spec_mean}
         sigma1 = float(ex["noise"]["sigma"]) / cfg.p * 0.01
         snr = {p: np.median(clean[arcs] / np.sqrt(clean[arcs] / cfg.exposure_time + (sigma1 * p / 0.01) ** 2))
                for p in (0.01, 0.10, 0.33)}

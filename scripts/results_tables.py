@@ -6,8 +6,7 @@
 
 For each file: overall accuracy, ROC AUC, macro-only accuracy, calibration, then one table per
 m_high bin and one per ideal-observer delta_chi2 bin (accuracy %, 95% Wilson interval, TPR at
-fixed FPR). Numbers
-are printed as measured; nothing is typed in by hand.
+fixed FPR). Numbers are printed as measured; nothing is typed in by hand.
 """
 from __future__ import annotations
 
@@ -84,28 +83,32 @@ def side_by_side(named: dict) -> str:
     """The markdown table of several metrics.json ({label: metrics}) per m_high bin: accuracy at
     the threshold and TPR at FPR 10% of each, with their macro-only accuracy and ROC AUC; then,
     for those with a `limit`, its fractions per bin side by side."""
-    first = next(iter(named.values()))
+
+    def row(label, ns, cells) -> str:  # one n where the splits agree (the same truths), else each
+        n = str(ns[0]) if len(set(ns)) == 1 else " / ".join(map(str, ns))
+        return f"| {label} | {n} | " + " | ".join(cells) + " |"
+
+    def mass(b) -> str:
+        return f"{b['m_low']:.0e} - {b['m_high']:.0e}"
+
+    evals = list(named.values())
     head = " | ".join(f"{n} acc % | {n} TPR % at FPR 10%" for n in named)
     lines = [f"| m_high bin (M_sun) | n | {head} |", "|---|---|" + "---|---|" * len(named)]
-    def count(ns) -> str:  # one n where the splits agree (the same truths), else each
-        return str(ns[0]) if len(set(ns)) == 1 else " / ".join(map(str, ns))
-
-    lines.append(f"| macro-only | {count([m['macro_only']['n'] for m in named.values()])} | " + " | ".join(
-        f"{_pct(m['macro_only']['accuracy'])} | -" for m in named.values()) + " |")
-    for i, b in enumerate(first["substructure_bins"]):
-        cells = [m["substructure_bins"][i] for m in named.values()]
-        lines.append(f"| {b['m_low']:.0e} - {b['m_high']:.0e} | {count([c['n'] for c in cells])} | " + " | ".join(
-            f"{_pct(c['accuracy'])} | {_pct((c.get('tpr_at_fpr') or {}).get('0.1'))}" for c in cells) + " |")
-    lines.append(f"| ROC AUC | {count([m['n'] for m in named.values()])} | " + " | ".join(
-        f"{m['roc_auc']:.3f} | -" for m in named.values()) + " |")
+    lines.append(row("macro-only", [m["macro_only"]["n"] for m in evals],
+                     [f"{_pct(m['macro_only']['accuracy'])} | -" for m in evals]))
+    for i, b in enumerate(evals[0]["substructure_bins"]):
+        cells = [m["substructure_bins"][i] for m in evals]
+        lines.append(row(mass(b), [c["n"] for c in cells], [
+            f"{_pct(c['accuracy'])} | {_pct((c.get('tpr_at_fpr') or {}).get('0.1'))}" for c in cells]))
+    lines.append(row("ROC AUC", [m["n"] for m in evals], [f"{m['roc_auc']:.3f} | -" for m in evals]))
     limits = {n: m["limit"] for n, m in named.items() if m.get("limit")}
     if limits:  # the marginal ideal observer of those that ran it, side by side
         head = " | ".join(f"{n} delta_chi2_marginal >= 25 % | >= 100 %" for n in limits)
         lines += ["", f"| m_high bin (M_sun) | limit n | {head} |", "|---|---|" + "---|---|" * len(limits)]
         for i, b in enumerate(next(iter(limits.values()))["bins"]):
             cells = [lim["bins"][i] for lim in limits.values()]
-            lines.append(f"| {b['m_low']:.0e} - {b['m_high']:.0e} | {count([c['n'] for c in cells])} | " +
-                         " | ".join(f"{_pct(c['frac_ge_25'])} | {_pct(c['frac_ge_100'])}" for c in cells) + " |")
+            lines.append(row(mass(b), [c["n"] for c in cells],
+                             [f"{_pct(c['frac_ge_25'])} | {_pct(c['frac_ge_100'])}" for c in cells]))
     return "\n".join(lines)
 
 
@@ -141,21 +144,22 @@ def main(argv=None) -> int:
         except (OSError, KeyError, ValueError) as err:
             print(f"results_tables: {err}", file=sys.stderr)
             return 1
-    named = {}
+    loaded = []
     for path in args.metrics:
         try:
             with open(path) as f:
-                named[os.path.basename(os.path.dirname(os.path.abspath(path)))] = json.load(f)
+                loaded.append((path, json.load(f)))
         except (OSError, ValueError) as err:
             print(f"results_tables: {path}: {err}", file=sys.stderr)
             return 1
     if args.side_by_side:
-        if len(named) != len(args.metrics):
+        named = {os.path.basename(os.path.dirname(os.path.abspath(path))): m for path, m in loaded}
+        if len(named) != len(loaded):
             print("results_tables: --side_by_side needs files in folders of distinct names", file=sys.stderr)
             return 1
         print(side_by_side(named))
         return 0
-    for path, metrics in zip(args.metrics, named.values()):
+    for path, metrics in loaded:
         print(f"### {metrics.get('config', path)}\n\n{tables(metrics)}\n")
     return 0
 

@@ -17,15 +17,13 @@ def shipped():
     return run
 
 
-def test_shipped_run_is_complete_and_its_calibration_belongs_to_it(shipped):
+def test_shipped_run_is_the_papers_network_with_its_temperature(shipped):
+    # config, calibration digest and test metrics: test_every_shipped_network_... below
     assert runs.run_config(shipped) == "nsub_p01"
     model = runs.load_model(shipped)
     assert sum(int(np.prod(w.shape)) for w in model.trainable_weights) == 195_103
-    calibration = json.loads((shipped / "calibration.json").read_text())
-    assert calibration["model_sha256"] == runs.model_digest(shipped)
-    assert 0.1 < calibration["temperature"] < 10
+    assert 0.1 < json.loads((shipped / "calibration.json").read_text())["temperature"] < 10
     written = json.loads((shipped / "metrics.json").read_text())
-    assert written["config"] == "nsub_p01" and written["split"] == "test"
     assert [b["m_low"] for b in written["substructure_bins"]] == [1e8, 5e8, 1e9, 5e9, 1e10, 5e10]
 
 

@@ -80,13 +80,12 @@ def plot_sensitivity(metrics_list: list[dict], labels: list[str], path) -> None:
         if value is _tpr_percent:  # the limit curve beside the network's true-positive rate
             # The first evaluation's limit only; named after it when several are drawn.
             whose = f" ({labels[0]})" if len(metrics_list) > 1 else ""
-            for metrics in metrics_list[:1]:
-                for level, style in zip(LIMIT_LEVELS, ("--", ":")):
-                    frac = [math.nan if b[f"frac_ge_{level}"] is None else 100 * b[f"frac_ge_{level}"]
-                            for b in (metrics.get("limit") or {}).get("bins", [])]
-                    if frac:
-                        ax.plot(np.arange(1, len(frac) + 1), frac, color="k", linestyle=style,
-                                label=rf"marginal ideal observer, $\Delta\chi^2 \geq {level}$" + whose)
+            for level, style in zip(LIMIT_LEVELS, ("--", ":")):
+                frac = [math.nan if b[f"frac_ge_{level}"] is None else 100 * b[f"frac_ge_{level}"]
+                        for b in (first.get("limit") or {}).get("bins", [])]
+                if frac:
+                    ax.plot(np.arange(1, len(frac) + 1), frac, color="k", linestyle=style,
+                            label=rf"marginal ideal observer, $\Delta\chi^2 \geq {level}$" + whose)
             ax.legend(loc="upper left", fontsize="small")
         for level in (50, 75):
             ax.axhline(level, color="0.8", linestyle="--", linewidth=0.8, zorder=0)
