@@ -12,12 +12,14 @@ For each config (default: the paper's 12 and nsub_p01_dim) three steps, each ski
   (its run.json is the run's), made by scripts/ship.py.
 Then the comparison figures in WORK/figures. Before each step it prints what is done, what is
 left and the expected time of the rest, from the step times measured in WORK/timings.json (or,
-before any, the defaults below). `--status` prints that and exits.
+before any, the defaults below; a fit's time per epoch is measured while it runs). `--status`
+prints that and exits.
 """
 from __future__ import annotations
 
 import argparse
 import csv
+import functools
 import json
 import shlex
 import subprocess
@@ -128,6 +130,12 @@ class Study:
         measured[step] = seconds
         self.timings_path.write_text(json.dumps(measured, indent=2))
 
+    def record_epoch_time(self, config: str, before: int, start: float) -> None:
+        """Records the mean seconds per epoch of the fit of `config` begun at `start` (time.time())
+        with `before` epochs done, once it has finished more."""
+        if (epochs := self.epochs_done(config) - before) > 0:
+            self.record("epoch", (time.time() - start) / epochs)
+
     def left(self, configs: list[str]) -> list[tuple[str, str, float]]:
         """Returns the steps not done as (config, step, expected seconds)."""
         t = self.timings()
@@ -193,12 +201,20 @@ def study_schedule(fit_args: str) -> tuple[int, int]:
     return known.epochs, known.fine_tune_epochs
 
 
-def run_logged(cmd: list[str], log: Path) -> None:
-    """Runs cmd with its output in `log`; raises SystemExit naming the log if it fails."""
+def run_logged(cmd: list[str], log: Path, progress=None, every: float = 60.0) -> None:
+    """Runs cmd with its output in `log`, calling progress() every `every` seconds while it runs;
+    raises SystemExit naming the log if it fails."""
     log.parent.mkdir(parents=True, exist_ok=True)
     print("  $ " + shlex.join(cmd), flush=True)
     with open(log, "a") as f:
-        code = subprocess.call(cmd, stdout=f, stderr=subprocess.STDOUT)
+        proc = subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT)
+        while True:
+            try:
+                code = proc.wait(timeout=every)
+                break
+            except subprocess.TimeoutExpired:
+                if progress:
+                    progress()
     if code:
         raise SystemExit(f"reproduce: failed ({code}): {shlex.join(cmd)}; see {log}")
 
@@ -236,12 +252,12 @@ def main(argv=None) -> int:
                        logs / f"build_{config}.log")
         elif step == "fit":
             before = study.epochs_done(config)
+            # Timed while it runs too, so that a fit stopped with its session refines the estimate.
             run_logged(["lens-fit", "--config", config, "--data_dir", str(study.data),
                         "--out", str(study.run(config)), *shlex.split(args.fit_args)],
-                       logs / f"fit_{config}.log")
-            epochs = study.epochs_done(config) - before
-            if epochs:
-                study.record("epoch", (time.time() - start) / epochs)
+                       logs / f"fit_{config}.log",
+                       progress=functools.partial(study.record_epoch_time, config, before, start))
+            study.record_epoch_time(config, before, start)
             step = None
         elif step == "evaluate":
             run_logged(["lens-evaluate", "--model_dir", str(study.run(config)), "--data_dir",

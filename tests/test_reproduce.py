@@ -126,3 +126,25 @@ def test_with_ship_a_network_is_shipped_once_its_run_is_done(tmp_path):
     assert "nsub_p01         build done, fit done, evaluate done, ship done" in result.stdout
     assert "nsub_p33         build done, fit done, evaluate done, ship left" in result.stdout
     assert f"1 step(s) left, about {reproduce.hours(reproduce.DEFAULT_SECONDS['ship'])}" in result.stdout
+
+
+def test_a_fit_is_timed_while_it_runs(tmp_path):
+    fake_done(tmp_path, "nsub_p10", epochs=2)
+    study = reproduce.Study(tmp_path)
+    metrics, finished = tmp_path / "runs" / "nsub_p10" / "metrics.csv", tmp_path / "finished"
+    # A stand-in for lens-fit: three more epochs, then a while before it ends.
+    fit = (f"import time; from pathlib import Path; m = Path({str(metrics)!r})\n"
+           "for e in range(2, 5):\n    time.sleep(0.2); m.write_text(m.read_text() + f'{e},1.0\\n')\n"
+           f"time.sleep(1.5); Path({str(finished)!r}).touch()")
+    seen = []
+
+    def progress():
+        study.record_epoch_time("nsub_p10", 2, start)
+        seen.append((study.timings()["epoch"], finished.exists()))
+
+    start = time.time()
+    reproduce.run_logged([sys.executable, "-c", fit], tmp_path / "fit.log", progress=progress, every=0.1)
+    recorded = [t for t, ended in seen if not ended and t != reproduce.DEFAULT_SECONDS["epoch"]]
+    assert recorded, seen  # an epoch time was recorded before the fit ended
+    assert 0.2 <= recorded[-1] <= 1.0  # about 0.2 s an epoch, measured from the start
+    assert json.loads((tmp_path / "timings.json").read_text())["epoch"] == recorded[-1]
