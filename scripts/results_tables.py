@@ -3,6 +3,7 @@
     python scripts/results_tables.py eval/nsub_p01/metrics.json [more metrics.json ...]
     python scripts/results_tables.py --side_by_side eval/nsub_p01/metrics.json eval/nsub_p33/metrics.json
     python scripts/results_tables.py --runs runs/a runs/b     # training curves side by side
+    python scripts/results_tables.py --paper WORK/eval        # the paper's statements, judged
 
 For each file: overall accuracy, ROC AUC, macro-only accuracy, calibration, then one table per
 m_high bin and one per ideal-observer delta_chi2 bin (accuracy %, 95% Wilson interval, TPR at
@@ -11,9 +12,12 @@ fixed FPR). Numbers are printed as measured; nothing is typed in by hand.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import sys
+
+import paper_statements
 
 
 def _pct(x) -> str:
@@ -131,13 +135,35 @@ def curves(runs: list[str]) -> str:
     return "\n".join(lines)
 
 
+def study_metrics(eval_dir: str, config: str) -> dict | None:
+    """Returns EVAL/<config>/metrics.json, None if there is none; raises ValueError if it is not
+    an evaluation of a network trained on that config, on that config."""
+    path = os.path.join(eval_dir, config, "metrics.json")
+    if not os.path.isfile(path):
+        return None
+    with open(path) as f:
+        metrics = json.load(f)
+    if (metrics.get("config"), metrics.get("trained_on")) != (config, config):
+        raise ValueError(f"{path} evaluates a network trained on {metrics.get('trained_on')} on "
+                         f"{metrics.get('config')}, not the study's {config} on {config}")
+    return metrics
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("metrics", nargs="*", help="metrics.json files written by lens-evaluate")
     parser.add_argument("--runs", nargs="+", default=[], help="lens-fit run folders: their curves side by side")
     parser.add_argument("--side_by_side", action="store_true",
                         help="one table of the metrics files side by side, each named by its folder")
+    parser.add_argument("--paper", metavar="EVAL", help="the study's evaluations (EVAL/<config>/metrics.json, "
+                        "as scripts/reproduce.sh writes them): the paper's statements beside them")
     args = parser.parse_args(argv)
+    if args.paper:
+        try:
+            print(paper_statements.table(functools.partial(study_metrics, args.paper)))
+        except (OSError, KeyError, ValueError) as err:
+            print(f"results_tables: {err}", file=sys.stderr)
+            return 1
     if args.runs:
         try:
             print(curves(args.runs))

@@ -1,0 +1,148 @@
+"""The paper's statements about its Fig. 4 (section III), each judged on the study's metrics.json.
+
+`results_tables.py --paper EVAL` prints them: one row per statement, with the numbers it rests on
+and yes / **no** / pending (a config not yet evaluated). The paper gives no numbers for these
+statements, so each one is judged by a rule written beside it here.
+"""
+from __future__ import annotations
+
+import math
+from typing import Callable
+
+POPULATIONS = ("single", "nsub", "fsub")
+NOISE = ("p01", "p10", "p33")
+SIMILAR = 0.10  # "very similar in all three data sets": within 10 points of each other per bin
+FALLS_ABOVE = 0.60  # "falls" is judged where the lower-noise network is above 60% (issue 14's bar)
+SHOWN = 1e9  # the paper's Fig. 4 omits m_high below 1e9 M_sun ("below 50%")
+CHANCE_SE = 3.0  # at chance: ROC AUC within 3 standard errors of 0.5
+
+
+def _bins(metrics: dict) -> dict[tuple[float, float], dict]:
+    return {(b["m_low"], b["m_high"]): b for b in metrics["substructure_bins"]}
+
+
+def _name(edges) -> str:
+    return f"{edges[0]:.0e} - {edges[1]:.0e}"
+
+
+def _pct(x: float) -> str:
+    return f"{100 * x:.1f}"
+
+
+def _verdict(ok: bool) -> str:
+    return "yes" if ok else "**no**"
+
+
+def chance_se(metrics: dict) -> float:
+    """Returns the standard error of ROC AUC under the null (Mann-Whitney, no ties):
+    sqrt((n0 + n1 + 1) / (12 n0 n1)), n0 macro-only and n1 substructure images."""
+    n0 = metrics["macro_only"]["n"]
+    n1 = metrics["n"] - n0
+    return math.sqrt((n0 + n1 + 1) / (12 * n0 * n1))
+
+
+def statements(load: Callable[[str], dict | None]) -> list[tuple[str, str, str]]:
+    """Returns (statement, measured, agrees) rows; load(config) gives its metrics.json or None."""
+    rows = []
+
+    def row(statement: str, configs: list[str], judge: Callable[..., tuple[str, bool]]) -> None:
+        found = {c: load(c) for c in configs}
+        missing = [c for c, m in found.items() if m is None]
+        if missing:
+            rows.append((statement, "-", "pending: " + ", ".join(missing) + " not evaluated"))
+            return
+        measured, ok = judge(*found.values())
+        rows.append((statement, measured, _verdict(ok)))
+
+    def low_and_shown(m):
+        low = [b for e, b in _bins(m).items() if e[1] <= SHOWN]
+        first = next(b for e, b in sorted(_bins(m).items()) if e[0] >= SHOWN)
+        text = " / ".join(_pct(b["accuracy"]) for b in low) + f" below 1e9; {_pct(first['accuracy'])} in " \
+            + _name((first["m_low"], first["m_high"]))
+        return text, all(b["accuracy"] < 0.5 for b in low) and first["accuracy"] > 0.5
+
+    def from_5e9(m):
+        top = {e: b for e, b in _bins(m).items() if e[0] >= 5e9}
+        return (", ".join(f"{_pct(b['accuracy'])} in {_name(e)}" for e, b in sorted(top.items())),
+                all(b["accuracy"] >= 0.75 for b in top.values()))
+
+    for pop in POPULATIONS:
+        c = f"{pop}_p01"
+        row(f"{c}: below 50% under 1e9 M_sun, above 50% in the lowest bin shown", [c], low_and_shown)
+        row(f"{c}: >= 75% from (0.5 - 1) x 1e10 M_sun up", [c], from_5e9)
+
+    def similar(*ms):
+        spreads = {}
+        for e in _bins(ms[0]):
+            if e[0] >= SHOWN:
+                acc = [_bins(m)[e]["accuracy"] for m in ms]
+                spreads[e] = max(acc) - min(acc)
+        worst = max(spreads, key=spreads.get)
+        return (f"largest spread {_pct(spreads[worst])} points, in {_name(worst)}",
+                spreads[worst] <= SIMILAR)
+
+    for p in NOISE:
+        row(f"{p[1:].lstrip('0')}% noise: single, nsub and fsub very similar (within {100 * SIMILAR:.0f} "
+            "points in every bin shown)", [f"{pop}_{p}" for pop in POPULATIONS], similar)
+
+    def falls(*ms):
+        # Each step up in noise is lower in every bin where the step below it is above 60%.
+        judged, parts = True, []
+        for e in sorted(_bins(ms[0])):
+            acc = [_bins(m)[e]["accuracy"] for m in ms]
+            if acc[0] > FALLS_ABOVE:
+                parts.append(f"{_name(e)}: " + " / ".join(map(_pct, acc)))
+            judged &= all(hi < lo for lo, hi in zip(acc, acc[1:]) if lo > FALLS_ABOVE)
+        aucs = " / ".join(f"{m['roc_auc']:.3f}" for m in ms)
+        if not parts:
+            return f"no bin above {100 * FALLS_ABOVE:.0f}% at 1%; AUC {aucs}", False
+        return "; ".join(parts) + f"; AUC {aucs}", judged
+
+    for pop in POPULATIONS:
+        row(f"{pop}: accuracy falls as noise rises, 1 / 10 / 33% (bins above {100 * FALLS_ABOVE:.0f}%)",
+            [f"{pop}_{p}" for p in NOISE], falls)
+
+    def correlated(*ms):
+        cells = {"macro-only": [m["macro_only"]["accuracy"] for m in ms]}
+        for e in sorted(_bins(ms[0])):
+            if e[0] >= SHOWN:
+                cells[_name(e)] = [_bins(m)[e]["accuracy"] for m in ms]
+        lower = [all(b < a for a, b in zip(acc, acc[1:])) for acc in cells.values()]
+        return ("; ".join(f"{k}: " + " / ".join(map(_pct, v)) for k, v in cells.items()),
+                all(lower))
+
+    lengths = ["single_p10", "single_p10_l005", "single_p10_l010"]
+    row('single, 10%: correlated noise (L = 0, 0.05", 0.1") lowers every bin shown and macro-only',
+        lengths, correlated)
+
+    def first_75(m):
+        first = next((e for e, b in sorted(_bins(m).items()) if b["accuracy"] >= 0.75), None)
+        return ("first bin at >= 75%: " + (_name(first) if first else "none"),
+                first is not None and first[0] == 1e10)
+
+    row('single, 10%, L = 0.1": >= 75% first in (1 - 5) x 1e10 M_sun', ["single_p10_l010"], first_75)
+
+    def same_top(*ms):
+        top = [max(_bins(m).items())[1] for m in ms]
+        text = " / ".join(f"{_pct(b['accuracy'])} ({_pct(b['ci'][0])} - {_pct(b['ci'][1])})" for b in top)
+        return text + " at 1 / 10 / 33%", max(b["ci"][0] for b in top) <= min(b["ci"][1] for b in top)
+
+    row("nsub: the top bin the same at all three noise levels (95% intervals overlap)",
+        [f"nsub_{p}" for p in NOISE], same_top)
+
+    def at_chance(m):
+        se = chance_se(m)
+        return (f"AUC {m['roc_auc']:.3f}, {abs(m['roc_auc'] - 0.5) / se:.1f} standard errors from 0.5",
+                abs(m["roc_auc"] - 0.5) <= CHANCE_SE * se)
+
+    row(f"the null test (anywhere) at chance (AUC within {CHANCE_SE:g} standard errors of 0.5)",
+        ["anywhere_p01"], at_chance)
+    return rows
+
+
+def table(load: Callable[[str], dict | None]) -> str:
+    """The markdown table of `statements(load)`."""
+    lines = ["| paper's statement (section III) | measured (accuracy %, at the threshold) | agrees? |",
+             "|---|---|---|"]
+    lines += [f"| {s} | {m} | {v} |" for s, m, v in statements(load)]
+    return "\n".join(lines)

@@ -1,0 +1,88 @@
+"""scripts/paper_statements.py: the paper's statements judged on a study's metrics.json files."""
+import json
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
+import paper_statements  # noqa: E402
+import reproduce  # noqa: E402
+import results_tables  # noqa: E402
+
+EDGES = [(1e8, 5e8), (5e8, 1e9), (1e9, 5e9), (5e9, 1e10), (1e10, 5e10), (5e10, 1e11)]
+# Accuracies (%) per m_high bin that agree with every statement of the paper.
+AGREE = {
+    "p01": [30, 35, 55, 80, 90, 95], "p10": [25, 30, 52, 70, 85, 94], "p33": [20, 25, 51, 60, 75, 93],
+    "l005": [22, 28, 50, 65, 80, 90], "l010": [20, 25, 45, 60, 78, 85],
+}
+
+
+def fake(config: str, acc: list[float], macro=80.0, auc=0.7, half_width=3.0) -> dict:
+    """A metrics.json of `config` with these accuracies (%) per bin and 95% intervals of +- half_width."""
+    bins = [{"m_low": lo, "m_high": hi, "n": 800, "accuracy": a / 100,
+             "ci": [(a - half_width) / 100, (a + half_width) / 100]} for (lo, hi), a in zip(EDGES, acc)]
+    return {"config": config, "trained_on": config, "n": 10000, "roc_auc": auc,
+            "macro_only": {"n": 5000, "accuracy": macro / 100}, "substructure_bins": bins}
+
+
+def agreeing() -> dict:
+    study = {}
+    for config in reproduce.PAPER_CONFIGS:
+        key = config.split("_")[-1]
+        macro = {"l005": 78.0, "l010": 76.0}.get(key, 80.0)
+        study[config] = fake(config, AGREE[key], macro, auc=0.5 if config.startswith("anywhere") else 0.7)
+    return study
+
+
+def verdicts(study: dict) -> list[str]:
+    return [v for _, _, v in paper_statements.statements(study.get)]
+
+
+def test_a_study_that_agrees_is_yes_everywhere():
+    assert set(verdicts(agreeing())) == {"yes"}
+
+
+def test_each_disagreement_is_a_no_in_its_own_row():
+    study = agreeing()
+    # Above 10% there: noise does not lower it, and nsub is 15 points from single and fsub at 33%.
+    study["nsub_p33"]["substructure_bins"][4]["accuracy"] = 0.90
+    study["anywhere_p01"]["roc_auc"] = 0.53  # 5.2 standard errors from 0.5
+    rows = paper_statements.statements(study.get)
+    wrong = {s for s, _, v in rows if v == "**no**"}
+    assert wrong == {"nsub: accuracy falls as noise rises, 1 / 10 / 33% (bins above 60%)",
+                     "33% noise: single, nsub and fsub very similar (within 10 points in every bin shown)",
+                     "the null test (anywhere) at chance (AUC within 3 standard errors of 0.5)"}
+    similar = next(m for s, m, _ in rows if s.startswith("33% noise"))
+    assert similar == "largest spread 15.0 points, in 1e+10 - 5e+10"
+    chance = next(m for s, m, _ in rows if s.startswith("the null test"))
+    assert chance == "AUC 0.530, 5.2 standard errors from 0.5"
+    # The top bins at 1 / 10 / 33% no longer overlap: the nsub top-bin statement fails too.
+    study["nsub_p33"]["substructure_bins"][5]["accuracy"] = 0.80
+    study["nsub_p33"]["substructure_bins"][5]["ci"] = [0.77, 0.83]
+    assert "**no**" == dict((s, v) for s, _, v in paper_statements.statements(study.get))[
+        "nsub: the top bin the same at all three noise levels (95% intervals overlap)"]
+
+
+def test_a_config_not_evaluated_leaves_its_statements_pending():
+    study = agreeing()
+    del study["single_p10_l010"]
+    rows = {s: v for s, _, v in paper_statements.statements(study.get)}
+    pending = {s for s, v in rows.items() if v.startswith("pending")}
+    assert pending == {'single, 10%: correlated noise (L = 0, 0.05", 0.1") lowers every bin shown and macro-only',
+                       'single, 10%, L = 0.1": >= 75% first in (1 - 5) x 1e10 M_sun'}
+    assert rows['single, 10%, L = 0.1": >= 75% first in (1 - 5) x 1e10 M_sun'] == \
+        "pending: single_p10_l010 not evaluated"
+
+
+def test_results_tables_reads_the_study_and_refuses_a_stand_in(tmp_path, capsys):
+    for config, metrics in agreeing().items():
+        (tmp_path / config).mkdir()
+        (tmp_path / config / "metrics.json").write_text(json.dumps(metrics))
+    assert results_tables.main(["--paper", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert out.count("| yes |") == len(paper_statements.statements(agreeing().get)) and "**no**" not in out
+    # An evaluation of another config's network (a stand-in, as for a limit) is not the study's.
+    stand_in = {**agreeing()["nsub_p10"], "trained_on": "nsub_p01"}
+    (tmp_path / "nsub_p10" / "metrics.json").write_text(json.dumps(stand_in))
+    assert results_tables.main(["--paper", str(tmp_path)]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("results_tables: ") and "trained on nsub_p01" in err and err.count("\n") == 1
