@@ -140,9 +140,25 @@ def statements(load: Callable[[str], dict | None]) -> list[tuple[str, str, str]]
     return rows
 
 
-def table(load: Callable[[str], dict | None]) -> str:
-    """The markdown table of `statements(load)`."""
+def failures(load: Callable[[str], dict | None], configs: list[str]) -> list[tuple[str, str]]:
+    """Returns (config, AUC text) for each evaluated config but the null test whose network is at
+    chance (AUC within CHANCE_SE standard errors of 0.5): the paper finds signal in all of them."""
+    found = []
+    for c in configs:
+        m = load(c)
+        if m is not None and not c.startswith("anywhere"):
+            z = abs(m["roc_auc"] - 0.5) / chance_se(m)
+            if z <= CHANCE_SE:
+                found.append((c, f"AUC {m['roc_auc']:.3f}, {z:.1f} standard errors from 0.5"))
+    return found
+
+
+def table(load: Callable[[str], dict | None], configs: list[str]) -> str:
+    """The markdown table of `statements(load)`, then the networks of `configs` at chance."""
     lines = ["| paper's statement (section III) | measured (accuracy %, at the threshold) | agrees? |",
              "|---|---|---|"]
     lines += [f"| {s} | {m} | {v} |" for s, m, v in statements(load)]
+    failed = failures(load, configs)
+    lines += ["", "Networks at chance where the paper finds signal: " + (
+        "; ".join(f"**{c}** ({auc})" for c, auc in failed) + ": failures" if failed else "none")]
     return "\n".join(lines)

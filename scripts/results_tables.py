@@ -18,6 +18,7 @@ import os
 import sys
 
 import paper_statements
+import reproduce
 
 
 def _pct(x) -> str:
@@ -160,7 +161,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     if args.paper:
         try:
-            print(paper_statements.table(functools.partial(study_metrics, args.paper)))
+            print(paper_statements.table(functools.partial(study_metrics, args.paper), reproduce.CONFIGS))
         except (OSError, KeyError, ValueError) as err:
             print(f"results_tables: {err}", file=sys.stderr)
             return 1

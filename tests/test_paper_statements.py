@@ -80,6 +80,13 @@ def test_results_tables_reads_the_study_and_refuses_a_stand_in(tmp_path, capsys)
     assert results_tables.main(["--paper", str(tmp_path)]) == 0
     out = capsys.readouterr().out
     assert out.count("| yes |") == len(paper_statements.statements(agreeing().get)) and "**no**" not in out
+    assert "Networks at chance where the paper finds signal: none" in out
+    # A network at chance on a config with signal is named a failure; the null test is not.
+    flat = {**agreeing()["single_p33"], "roc_auc": 0.51}
+    (tmp_path / "single_p33" / "metrics.json").write_text(json.dumps(flat))
+    assert results_tables.main(["--paper", str(tmp_path)]) == 0
+    assert ("Networks at chance where the paper finds signal: **single_p33** (AUC 0.510, 1.7 standard "
+            "errors from 0.5): failures") in capsys.readouterr().out
     # An evaluation of another config's network (a stand-in, as for a limit) is not the study's.
     stand_in = {**agreeing()["nsub_p10"], "trained_on": "nsub_p01"}
     (tmp_path / "nsub_p10" / "metrics.json").write_text(json.dumps(stand_in))
