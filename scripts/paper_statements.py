@@ -6,7 +6,9 @@ statements, so each one is judged by a rule written beside it here.
 """
 from __future__ import annotations
 
+import json
 import math
+import os
 from typing import Callable
 
 POPULATIONS = ("single", "nsub", "fsub")
@@ -15,6 +17,20 @@ SIMILAR = 0.10  # "very similar in all three data sets": within 10 points of eac
 FALLS_ABOVE = 0.60  # "falls" is judged where the lower-noise network is above 60% (issue 14's bar)
 SHOWN = 1e9  # the paper's Fig. 4 omits m_high below 1e9 M_sun ("below 50%")
 CHANCE_SE = 3.0  # at chance: ROC AUC within 3 standard errors of 0.5
+
+
+def study_metrics(eval_dir: str, config: str) -> dict | None:
+    """Returns EVAL/<config>/metrics.json, None if there is none; raises ValueError if it is not
+    an evaluation of a network trained on that config, on that config."""
+    path = os.path.join(eval_dir, config, "metrics.json")
+    if not os.path.isfile(path):
+        return None
+    with open(path) as f:
+        metrics = json.load(f)
+    if (metrics.get("config"), metrics.get("trained_on")) != (config, config):
+        raise ValueError(f"{path} evaluates a network trained on {metrics.get('trained_on')} on "
+                         f"{metrics.get('config')}, not the study's {config} on {config}")
+    return metrics
 
 
 def _bins(metrics: dict) -> dict[tuple[float, float], dict]:

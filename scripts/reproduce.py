@@ -10,7 +10,8 @@ For each config (default: the paper's 12 and nsub_p01_dim) three steps, each ski
 - evaluate: WORK/eval/<config>/metrics.json is newer than the run's model.keras;
 - ship (with --ship DIR, e.g. training/shipped): DIR/<config> holds the finished run's network
   (its run.json is the run's), made by scripts/ship.py.
-Then the comparison figures in WORK/figures. Before each step it prints what is done, what is
+Then the comparison figures in WORK/figures, and there paper_statements.md: the paper's statements
+judged on the evaluations (scripts/paper_statements.py). Before each step it prints what is done, what is
 left and the expected time of the rest, from the step times measured in WORK/timings.json (or,
 before any, the defaults below; a fit's time per epoch is measured while it runs). `--status`
 prints that and exits.
@@ -26,6 +27,8 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+
+import paper_statements
 
 PAPER_CONFIGS = ["single_p01", "single_p10", "single_p33", "nsub_p01", "nsub_p10", "nsub_p33",
                  "fsub_p01", "fsub_p10", "fsub_p33", "single_p10_l005", "single_p10_l010",
@@ -279,7 +282,18 @@ def main(argv=None) -> int:
                 figure.is_file() and figure.stat().st_mtime >= max(f.stat().st_mtime for f in files)):
             run_logged(["lens-evaluate", "compare", *map(str, files), "--labels", *labels,
                         "--out", str(figure)], logs / "figures.log")
-    print(f"figures in {args.work / 'figures'}; metrics in {args.work / 'eval'}/*/metrics.json")
+    statements = args.work / "figures" / "paper_statements.md"
+    try:
+        text = paper_statements.table(
+            functools.partial(paper_statements.study_metrics, str(args.work / "eval")), CONFIGS)
+    except (OSError, KeyError, ValueError) as err:
+        raise SystemExit(f"reproduce: the paper's statements: {err}") from None
+    statements.parent.mkdir(parents=True, exist_ok=True)
+    partial = statements.with_suffix(".md.partial")  # never a half-written table
+    partial.write_text(text + "\n")
+    partial.replace(statements)
+    print(f"figures and the paper's statements judged ({statements.name}) in {args.work / 'figures'}; "
+          f"metrics in {args.work / 'eval'}/*/metrics.json")
     return 0
 
 

@@ -136,20 +136,6 @@ def curves(runs: list[str]) -> str:
     return "\n".join(lines)
 
 
-def study_metrics(eval_dir: str, config: str) -> dict | None:
-    """Returns EVAL/<config>/metrics.json, None if there is none; raises ValueError if it is not
-    an evaluation of a network trained on that config, on that config."""
-    path = os.path.join(eval_dir, config, "metrics.json")
-    if not os.path.isfile(path):
-        return None
-    with open(path) as f:
-        metrics = json.load(f)
-    if (metrics.get("config"), metrics.get("trained_on")) != (config, config):
-        raise ValueError(f"{path} evaluates a network trained on {metrics.get('trained_on')} on "
-                         f"{metrics.get('config')}, not the study's {config} on {config}")
-    return metrics
-
-
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("metrics", nargs="*", help="metrics.json files written by lens-evaluate")
@@ -161,7 +147,8 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     if args.paper:
         try:
-            print(paper_statements.table(functools.partial(study_metrics, args.paper), reproduce.CONFIGS))
+            print(paper_statements.table(functools.partial(paper_statements.study_metrics, args.paper),
+                                         reproduce.CONFIGS))
         except (OSError, KeyError, ValueError) as err:
             print(f"results_tables: {err}", file=sys.stderr)
             return 1

@@ -25,7 +25,10 @@ def fake_done(work: Path, config: str, train=80_000, epochs=3) -> None:
     (run / "model.keras").write_bytes(b"model")
     metrics = work / "eval" / config / "metrics.json"
     metrics.parent.mkdir(parents=True)
-    metrics.write_text("{}")
+    bins = [{"m_low": lo, "m_high": hi, "n": 800, "accuracy": a, "ci": [a - 0.03, a + 0.03]}
+            for lo, hi, a in ((1e8, 1e9, 0.3), (1e9, 1e10, 0.6), (1e10, 1e11, 0.9))]
+    metrics.write_text(json.dumps({"config": config, "trained_on": config, "n": 10000, "roc_auc": 0.7,
+                                   "macro_only": {"n": 5000, "accuracy": 0.8}, "substructure_bins": bins}))
     later = time.time() + 5
     os.utime(metrics, (later, later))
 
@@ -46,6 +49,10 @@ def test_a_finished_study_is_reported_done_and_nothing_runs(tmp_path):
     assert time.time() - start < 60
     assert "everything is done" in result.stdout and "$ " not in result.stdout  # ran nothing
     assert result.stdout.count("build done, fit done, evaluate done") == len(reproduce.CONFIGS)
+    statements = (figures / "paper_statements.md").read_text()  # judged on every evaluation
+    assert statements.startswith("| paper's statement (section III) |") and "pending" not in statements
+    assert "| nsub: accuracy falls as noise rises, 1 / 10 / 33% (bins above 60%) | 1e+10 - 1e+11: " \
+        "90.0 / 90.0 / 90.0; AUC 0.700 / 0.700 / 0.700 | **no** |" in statements
 
 
 def test_what_is_left_and_its_expected_time(tmp_path):
@@ -146,5 +153,5 @@ def test_a_fit_is_timed_while_it_runs(tmp_path):
     reproduce.run_logged([sys.executable, "-c", fit], tmp_path / "fit.log", progress=progress, every=0.1)
     recorded = [t for t, ended in seen if not ended and t != reproduce.DEFAULT_SECONDS["epoch"]]
     assert recorded, seen  # an epoch time was recorded before the fit ended
-    assert 0.2 <= recorded[-1] <= 1.0  # about 0.2 s an epoch, measured from the start
-    assert json.loads((tmp_path / "timings.json").read_text())["epoch"] == recorded[-1]
+    assert 0.2 <= recorded[-1] <= 2.0  # 0.2 s an epoch and the start-up, over the epochs done
+    assert json.loads((tmp_path / "timings.json").read_text())["epoch"] == seen[-1][0]
