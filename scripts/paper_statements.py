@@ -65,17 +65,21 @@ def statements(load: Callable[[str], dict | None]) -> list[tuple[str, str, str]]
         found = {c: load(c) for c in configs}
         missing = [c for c, m in found.items() if m is None]
         if missing:
-            rows.append((statement, "-", "pending: " + ", ".join(missing) + " not evaluated"))
+            # A comparison of three shows the two that are evaluated, judged when all are.
+            have = {c: m for c, m in found.items() if m is not None}
+            measured = (", ".join(have) + ": " + judge(*have.values())[0]) if len(have) >= 2 else "-"
+            rows.append((statement, measured, "pending: " + ", ".join(missing) + " not evaluated"))
             return
         measured, ok = judge(*found.values())
         rows.append((statement, measured, _verdict(ok)))
 
-    def low_and_shown(m):
-        low = [b for e, b in _bins(m).items() if e[1] <= SHOWN]
-        first = next(b for e, b in sorted(_bins(m).items()) if e[0] >= SHOWN)
-        text = " / ".join(_pct(b["accuracy"]) for b in low) + f" below 1e9; {_pct(first['accuracy'])} in " \
-            + _name((first["m_low"], first["m_high"]))
-        return text, all(b["accuracy"] < 0.5 for b in low) and first["accuracy"] > 0.5
+    def below_1e9(m):
+        low = [b for e, b in sorted(_bins(m).items()) if e[1] <= SHOWN]
+        return " / ".join(_pct(b["accuracy"]) for b in low), all(b["accuracy"] < 0.5 for b in low)
+
+    def lowest_shown(m):
+        edges, b = next((e, b) for e, b in sorted(_bins(m).items()) if e[0] >= SHOWN)
+        return f"{_pct(b['accuracy'])} in {_name(edges)}", b["accuracy"] > 0.5
 
     def from_5e9(m):
         top = {e: b for e, b in _bins(m).items() if e[0] >= 5e9}
@@ -84,7 +88,8 @@ def statements(load: Callable[[str], dict | None]) -> list[tuple[str, str, str]]
 
     for pop in POPULATIONS:
         c = f"{pop}_p01"
-        row(f"{c}: below 50% under 1e9 M_sun, above 50% in the lowest bin shown", [c], low_and_shown)
+        row(f"{c}: below 50% in the bins under 1e9 M_sun", [c], below_1e9)
+        row(f"{c}: above 50% in the lowest bin shown, (1 - 5) x 1e9 M_sun", [c], lowest_shown)
         row(f"{c}: >= 75% from (0.5 - 1) x 1e10 M_sun up", [c], from_5e9)
 
     def similar(*ms):
@@ -141,9 +146,9 @@ def statements(load: Callable[[str], dict | None]) -> list[tuple[str, str, str]]
     def same_top(*ms):
         top = [max(_bins(m).items())[1] for m in ms]
         text = " / ".join(f"{_pct(b['accuracy'])} ({_pct(b['ci'][0])} - {_pct(b['ci'][1])})" for b in top)
-        return text + " at 1 / 10 / 33%", max(b["ci"][0] for b in top) <= min(b["ci"][1] for b in top)
+        return text, max(b["ci"][0] for b in top) <= min(b["ci"][1] for b in top)
 
-    row("nsub: the top bin the same at all three noise levels (95% intervals overlap)",
+    row("nsub: the top bin the same at all three noise levels, 1 / 10 / 33% (95% intervals overlap)",
         [f"nsub_{p}" for p in NOISE], same_top)
 
     def at_chance(m):

@@ -59,7 +59,7 @@ def test_each_disagreement_is_a_no_in_its_own_row():
     study["nsub_p33"]["substructure_bins"][5]["accuracy"] = 0.80
     study["nsub_p33"]["substructure_bins"][5]["ci"] = [0.77, 0.83]
     assert "**no**" == dict((s, v) for s, _, v in paper_statements.statements(study.get))[
-        "nsub: the top bin the same at all three noise levels (95% intervals overlap)"]
+        "nsub: the top bin the same at all three noise levels, 1 / 10 / 33% (95% intervals overlap)"]
 
 
 def test_a_config_not_evaluated_leaves_its_statements_pending():
@@ -71,6 +71,11 @@ def test_a_config_not_evaluated_leaves_its_statements_pending():
                        'single, 10%, L = 0.1": >= 75% first in (1 - 5) x 1e10 M_sun'}
     assert rows['single, 10%, L = 0.1": >= 75% first in (1 - 5) x 1e10 M_sun'] == \
         "pending: single_p10_l010 not evaluated"
+    # Of a comparison of three, the two evaluated are shown.
+    del study["nsub_p10"]
+    measured = {s: m for s, m, _ in paper_statements.statements(study.get)}
+    assert measured["nsub: the top bin the same at all three noise levels, 1 / 10 / 33% (95% intervals overlap)"] == \
+        "nsub_p01, nsub_p33: 95.0 (92.0 - 98.0) / 93.0 (90.0 - 96.0)"
 
 
 def test_results_tables_reads_the_study_and_refuses_a_stand_in(tmp_path, capsys):
