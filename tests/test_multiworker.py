@@ -29,7 +29,7 @@ def start(cmd, tf_config=None):
     return subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
 
-def finish(procs, timeout=150):
+def finish(procs, timeout=600):  # a hang guard: a loaded 2-core runner took over 150 s
     outputs = [p.communicate(timeout=timeout)[0] for p in procs]
     for p, text in zip(procs, outputs):
         assert p.returncode == 0, text[-3000:]

@@ -216,7 +216,7 @@ def test_fit_on_two_cpu_replicas_lowers_loss_and_survives_kill_9(data_dir, tmp_p
                     os.kill(proc.pid, signal.SIGKILL)
                     break
             time.sleep(0.02)
-        first_out, first_err = proc.communicate(timeout=300)
+        first_out, first_err = proc.communicate(timeout=600)
     finally:
         proc.kill()
     assert proc.returncode == -signal.SIGKILL, first_err[-3000:]
@@ -224,7 +224,7 @@ def test_fit_on_two_cpu_replicas_lowers_loss_and_survives_kill_9(data_dir, tmp_p
     done = json.loads(backup.read_text())["epoch"]
     assert 1 <= done < 25
 
-    again = subprocess.run(cmd, **kwargs, timeout=300)
+    again = subprocess.run(cmd, **kwargs, timeout=600)
     assert again.returncode == 0, again.stderr[-3000:]
     assert "replicas: 2" in again.stdout and "global batch: 16" in again.stdout
     assert f"resuming at epoch {done} of 25" in again.stdout
