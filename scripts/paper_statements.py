@@ -6,6 +6,7 @@ statements, so each one is judged by a rule written beside it here.
 """
 from __future__ import annotations
 
+import functools
 import json
 import math
 import os
@@ -57,6 +58,12 @@ def chance_se(metrics: dict) -> float:
     return math.sqrt((n0 + n1 + 1) / (12 * n0 * n1))
 
 
+def _chance(metrics: dict) -> tuple[str, bool]:
+    """Returns the AUC and its distance from 0.5 in standard errors, and whether it is at chance."""
+    z = abs(metrics["roc_auc"] - 0.5) / chance_se(metrics)
+    return f"AUC {metrics['roc_auc']:.3f}, {z:.1f} standard errors from 0.5", z <= CHANCE_SE
+
+
 def statements(load: Callable[[str], dict | None]) -> list[tuple[str, str, str]]:
     """Returns (statement, measured, agrees) rows; load(config) gives its metrics.json or None."""
     rows = []
@@ -93,10 +100,11 @@ def statements(load: Callable[[str], dict | None]) -> list[tuple[str, str, str]]
         row(f"{c}: >= 75% from (0.5 - 1) x 1e10 M_sun up", [c], from_5e9)
 
     def similar(*ms):
+        bins = [_bins(m) for m in ms]
         spreads = {}
-        for e in _bins(ms[0]):
+        for e in bins[0]:
             if e[0] >= SHOWN:
-                acc = [_bins(m)[e]["accuracy"] for m in ms]
+                acc = [b[e]["accuracy"] for b in bins]
                 spreads[e] = max(acc) - min(acc)
         worst = max(spreads, key=spreads.get)
         return (f"largest spread {_pct(spreads[worst])} points, in {_name(worst)}",
@@ -108,9 +116,10 @@ def statements(load: Callable[[str], dict | None]) -> list[tuple[str, str, str]]
 
     def falls(*ms):
         # Each step up in noise is lower in every bin where the step below it is above 60%.
+        bins = [_bins(m) for m in ms]
         judged, parts = True, []
-        for e in sorted(_bins(ms[0])):
-            acc = [_bins(m)[e]["accuracy"] for m in ms]
+        for e in sorted(bins[0]):
+            acc = [b[e]["accuracy"] for b in bins]
             if acc[0] > FALLS_ABOVE:
                 parts.append(f"{_name(e)}: " + " / ".join(map(_pct, acc)))
             judged &= all(hi < lo for lo, hi in zip(acc, acc[1:]) if lo > FALLS_ABOVE)
@@ -124,10 +133,11 @@ def statements(load: Callable[[str], dict | None]) -> list[tuple[str, str, str]]
             [f"{pop}_{p}" for p in NOISE], falls)
 
     def correlated(*ms):
+        bins = [_bins(m) for m in ms]
         cells = {"macro-only": [m["macro_only"]["accuracy"] for m in ms]}
-        for e in sorted(_bins(ms[0])):
+        for e in sorted(bins[0]):
             if e[0] >= SHOWN:
-                cells[_name(e)] = [_bins(m)[e]["accuracy"] for m in ms]
+                cells[_name(e)] = [b[e]["accuracy"] for b in bins]
         lower = [all(b < a for a, b in zip(acc, acc[1:])) for acc in cells.values()]
         return ("; ".join(f"{k}: " + " / ".join(map(_pct, v)) for k, v in cells.items()),
                 all(lower))
@@ -151,13 +161,8 @@ def statements(load: Callable[[str], dict | None]) -> list[tuple[str, str, str]]
     row("nsub: the top bin the same at all three noise levels, 1 / 10 / 33% (95% intervals overlap)",
         [f"nsub_{p}" for p in NOISE], same_top)
 
-    def at_chance(m):
-        se = chance_se(m)
-        return (f"AUC {m['roc_auc']:.3f}, {abs(m['roc_auc'] - 0.5) / se:.1f} standard errors from 0.5",
-                abs(m["roc_auc"] - 0.5) <= CHANCE_SE * se)
-
     row(f"the null test (anywhere) at chance (AUC within {CHANCE_SE:g} standard errors of 0.5)",
-        ["anywhere_p01"], at_chance)
+        ["anywhere_p01"], _chance)
     return rows
 
 
@@ -168,14 +173,15 @@ def failures(load: Callable[[str], dict | None], configs: list[str]) -> list[tup
     for c in configs:
         m = load(c)
         if m is not None and not c.startswith("anywhere"):
-            z = abs(m["roc_auc"] - 0.5) / chance_se(m)
-            if z <= CHANCE_SE:
-                found.append((c, f"AUC {m['roc_auc']:.3f}, {z:.1f} standard errors from 0.5"))
+            text, at_chance = _chance(m)
+            if at_chance:
+                found.append((c, text))
     return found
 
 
 def table(load: Callable[[str], dict | None], configs: list[str]) -> str:
     """The markdown table of `statements(load)`, then the networks of `configs` at chance."""
+    load = functools.cache(load)  # each config's metrics.json read once, not once a statement
     lines = ["| paper's statement (section III) | measured (accuracy %, at the threshold) | agrees? |",
              "|---|---|---|"]
     lines += [f"| {s} | {m} | {v} |" for s, m, v in statements(load)]

@@ -33,6 +33,10 @@ def _high(edge) -> str:
     return edge if isinstance(edge, str) else f"{edge:g}"  # JSON has no inf: the last edge is "inf"
 
 
+def _mass(b) -> str:
+    return f"{b['m_low']:.0e} - {b['m_high']:.0e}"
+
+
 def tables(metrics: dict) -> str:
     """The markdown block of one metrics.json."""
     mo = metrics["macro_only"]
@@ -50,7 +54,7 @@ def tables(metrics: dict) -> str:
         tpr = b.get("tpr_at_fpr") or {}
         rates = " / ".join(_pct(tpr.get(k)) for k in ("0.01", "0.05", "0.1"))
         auc = "-" if a.get("roc_auc") is None else f"{a['roc_auc']:.3f}"
-        lines.append(f"| {b['m_low']:.0e} - {b['m_high']:.0e} | {b['n']} | {_pct(b['accuracy'])} | "
+        lines.append(f"| {_mass(b)} | {b['n']} | {_pct(b['accuracy'])} | "
                      f"{_interval(b['ci'])} | {rates} | {auc} |")
     limit = metrics.get("limit")
     if limit:
@@ -64,7 +68,7 @@ def tables(metrics: dict) -> str:
             inside = [e for e in examples if b["m_low"] <= e["m_high"] < b["m_high"]
                       or (b is limit["bins"][-1] and e["m_high"] == b["m_high"])]
             known = sum(e["delta_chi2"] >= 25 for e in inside) / len(inside) if inside else None
-            lines.append(f"| {b['m_low']:.0e} - {b['m_high']:.0e} | {b['n']} | {_pct(b['frac_ge_25'])} | "
+            lines.append(f"| {_mass(b)} | {b['n']} | {_pct(b['frac_ge_25'])} | "
                          f"{_pct(b['frac_ge_100'])} | {_pct(known)} | "
                          f"{_pct((net.get('tpr_at_fpr') or {}).get('0.1'))} |")
         by_chi2 = limit.get("network_by_delta_chi2_marginal")
@@ -93,9 +97,6 @@ def side_by_side(named: dict) -> str:
         n = str(ns[0]) if len(set(ns)) == 1 else " / ".join(map(str, ns))
         return f"| {label} | {n} | " + " | ".join(cells) + " |"
 
-    def mass(b) -> str:
-        return f"{b['m_low']:.0e} - {b['m_high']:.0e}"
-
     evals = list(named.values())
     head = " | ".join(f"{n} acc % | {n} TPR % at FPR 10%" for n in named)
     lines = [f"| m_high bin (M_sun) | n | {head} |", "|---|---|" + "---|---|" * len(named)]
@@ -103,7 +104,7 @@ def side_by_side(named: dict) -> str:
                      [f"{_pct(m['macro_only']['accuracy'])} | -" for m in evals]))
     for i, b in enumerate(evals[0]["substructure_bins"]):
         cells = [m["substructure_bins"][i] for m in evals]
-        lines.append(row(mass(b), [c["n"] for c in cells], [
+        lines.append(row(_mass(b), [c["n"] for c in cells], [
             f"{_pct(c['accuracy'])} | {_pct((c.get('tpr_at_fpr') or {}).get('0.1'))}" for c in cells]))
     lines.append(row("ROC AUC", [m["n"] for m in evals], [f"{m['roc_auc']:.3f} | -" for m in evals]))
     limits = {n: m["limit"] for n, m in named.items() if m.get("limit")}
@@ -112,7 +113,7 @@ def side_by_side(named: dict) -> str:
         lines += ["", f"| m_high bin (M_sun) | limit n | {head} |", "|---|---|" + "---|---|" * len(limits)]
         for i, b in enumerate(next(iter(limits.values()))["bins"]):
             cells = [lim["bins"][i] for lim in limits.values()]
-            lines.append(row(mass(b), [c["n"] for c in cells],
+            lines.append(row(_mass(b), [c["n"] for c in cells],
                              [f"{_pct(c['frac_ge_25'])} | {_pct(c['frac_ge_100'])}" for c in cells]))
     return "\n".join(lines)
 
