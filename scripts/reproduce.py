@@ -139,9 +139,18 @@ class Study:
         if (epochs := self.epochs_done(config) - before) > 0:
             self.record("epoch", (time.time() - start) / epochs)
 
+    def fine_tune_epochs(self) -> tuple[float, int]:
+        """Returns (the expected fine-tuning epochs of a fit, the number of finished study fits
+        that gave it): their mean, or the schedule's maximum before any has finished (early
+        stopping usually ends fine-tuning well before it)."""
+        done = [min(max(self.epochs_done(c) - self.schedule[0], 0), self.schedule[1])
+                for c in CONFIGS if self.fit_done(c)]
+        return (sum(done) / len(done), len(done)) if done else (float(self.schedule[1]), 0)
+
     def left(self, configs: list[str]) -> list[tuple[str, str, float]]:
         """Returns the steps not done as (config, step, expected seconds)."""
         t = self.timings()
+        fit_epochs = self.schedule[0] + self.fine_tune_epochs()[0]
         steps = []
         for c in configs:
             if not self.build_done(c):
@@ -149,7 +158,7 @@ class Study:
             if self.other_schedule(c):
                 continue  # its network is not the study's: neither resumed nor evaluated
             if not self.fit_done(c):
-                steps.append((c, "fit", max(sum(self.schedule) - self.epochs_done(c), 0) * t["epoch"]))
+                steps.append((c, "fit", max(fit_epochs - self.epochs_done(c), 1) * t["epoch"]))
             if not self.evaluate_done(c):
                 steps.append((c, "evaluate", t["evaluate"]))
             if self.shipped and not self.ship_done(c):
@@ -187,7 +196,10 @@ def report(study: Study, configs: list[str]) -> list[tuple[str, str, float]]:
         print(f"  {c:<16} " + ", ".join(marks))
     total = sum(s for _, _, s in left)
     if left:
-        print(f"  {len(left)} step(s) left, about {hours(total)}", flush=True)
+        epochs, fits = study.fine_tune_epochs()
+        basis = (f"fine-tuning taken as {epochs:.0f} epochs, the mean of {fits} finished fit(s)" if fits
+                 else f"fine-tuning taken as its {epochs:.0f} epochs at most")
+        print(f"  {len(left)} step(s) left, about {hours(total)} ({basis})", flush=True)
     elif blocked:
         print(f"  nothing runs; blocked by runs of another schedule: {', '.join(blocked)}", flush=True)
     else:

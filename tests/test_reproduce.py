@@ -56,7 +56,8 @@ def test_a_finished_study_is_reported_done_and_nothing_runs(tmp_path):
 
 
 def test_what_is_left_and_its_expected_time(tmp_path):
-    fake_done(tmp_path, "nsub_p01")
+    fine_tune = 6  # nsub_p01 stopped fine-tuning after 6 of its 30 epochs
+    fake_done(tmp_path, "nsub_p01", epochs=reproduce.SCHEDULE[0] + fine_tune)
     fake_done(tmp_path, "nsub_p33", train=1_000)  # a --max_examples_per_split build: not done
     run = tmp_path / "runs" / "nsub_p33"
     record = json.loads((run / "run.json").read_text())
@@ -68,8 +69,10 @@ def test_what_is_left_and_its_expected_time(tmp_path):
         ("nsub_p33", "build"), ("nsub_p33", "fit"),
         ("single_p01", "build"), ("single_p01", "fit"), ("single_p01", "evaluate")]
     seconds = dict(((c, s), t) for c, s, t in left)
-    assert seconds[("nsub_p33", "fit")] == (sum(reproduce.SCHEDULE) - 3) * 10.0
-    assert seconds[("single_p01", "fit")] == sum(reproduce.SCHEDULE) * 10.0
+    # A fit is expected to fine-tune as long as the finished study fits did.
+    assert study.fine_tune_epochs() == (fine_tune, 1)
+    assert seconds[("nsub_p33", "fit")] == (reproduce.SCHEDULE[0] + fine_tune - 3) * 10.0
+    assert seconds[("single_p01", "fit")] == (reproduce.SCHEDULE[0] + fine_tune) * 10.0
     assert seconds[("single_p01", "evaluate")] == reproduce.DEFAULT_SECONDS["evaluate"]
     # An evaluation older than the model it evaluated is redone.
     os.utime(tmp_path / "eval" / "nsub_p01" / "metrics.json", (0, 0))
@@ -80,8 +83,13 @@ def test_what_is_left_and_its_expected_time(tmp_path):
                             capture_output=True, text=True, timeout=60)
     assert result.returncode == 0, result.stderr
     assert "nsub_p33         build left, fit 3/130 epochs, evaluate done" in result.stdout
-    total = 600 + 127 * 10 + 600 + 130 * 10 + reproduce.DEFAULT_SECONDS["evaluate"] * 2
-    assert f"6 step(s) left, about {reproduce.hours(total)}" in result.stdout
+    total = 600 + 103 * 10 + 600 + 106 * 10 + reproduce.DEFAULT_SECONDS["evaluate"] * 2
+    assert f"6 step(s) left, about {reproduce.hours(total)} (fine-tuning taken as 6 epochs, the " \
+        "mean of 1 finished fit(s))" in result.stdout
+    # Before any fit has finished, a fit is expected to take the whole schedule.
+    assert reproduce.Study(tmp_path / "empty").fine_tune_epochs() == (reproduce.SCHEDULE[1], 0)
+    assert reproduce.Study(tmp_path / "empty").left(["nsub_p10"])[1][2] == \
+        sum(reproduce.SCHEDULE) * reproduce.DEFAULT_SECONDS["epoch"]
 
 
 def test_a_run_of_another_schedule_is_reported_and_left_alone(tmp_path):
