@@ -5,6 +5,7 @@
 The shipped folder holds what lens-predict and lens-evaluate read (training/shipped/README.md):
 - model.keras: the run's best network saved without its optimizer state (a third of the size);
 - run.json: the run's record, as lens-fit wrote it;
+- metrics.csv: the run's training history, as lens-fit wrote it;
 - calibration.json: a temperature fitted on the run's validation split for that very file;
 - metrics.json: lens-evaluate on the test split of DATA.
 Everything is made in a folder beside DEST and moved into place at the end, so a failed or killed
@@ -19,7 +20,8 @@ import sys
 from pathlib import Path
 
 MAX_BYTES = 1_000_000  # "each under a megabyte" (the study's issue): the package carries them all
-SHIPPED_FILES = ("model.keras", "run.json", "calibration.json", "metrics.json")
+HISTORY_FILE = "metrics.csv"  # the training history, one row per epoch (lens-fit's)
+SHIPPED_FILES = ("model.keras", "run.json", "calibration.json", "metrics.json", HISTORY_FILE)
 
 
 class ShipError(Exception):
@@ -39,6 +41,8 @@ def ship(run: Path, data_dir: str, dest: Path | None = None, allow_unfinished: b
     if record.get("status") != "finished" and not allow_unfinished:
         raise ShipError(f"{run}: the run is {record.get('status', 'of unknown status')!r}, not "
                         "finished; finish it with the same lens-fit command, or pass --allow_unfinished")
+    if not (run / HISTORY_FILE).is_file():
+        raise ShipError(f"{run} has no {HISTORY_FILE}, the training history that lens-fit writes")
     dest = Path(dest) if dest else runs.shipped_dir(config)
     stage = dest.with_name(f".{dest.name}.staging")
     shutil.rmtree(stage, ignore_errors=True)
@@ -46,6 +50,7 @@ def ship(run: Path, data_dir: str, dest: Path | None = None, allow_unfinished: b
     try:
         runs.load_model(run, compile=False).save(stage / runs.MODEL_FILE)
         shutil.copyfile(run / runs.RUN_FILE, stage / runs.RUN_FILE)
+        shutil.copyfile(run / HISTORY_FILE, stage / HISTORY_FILE)
         metrics = evaluate.evaluate_run(str(stage), None, data_dir, "test", out=stage / "eval")
         metrics.update(model_dir=str(dest), out=str(dest))
         (stage / evaluate.METRICS_FILE).write_text(json.dumps(metrics, indent=2) + "\n")
@@ -53,15 +58,21 @@ def ship(run: Path, data_dir: str, dest: Path | None = None, allow_unfinished: b
         size = sum((stage / f).stat().st_size for f in SHIPPED_FILES)
         if size > MAX_BYTES:
             raise ShipError(f"{run}: the shipped files would take {size:,} bytes, over {MAX_BYTES:,}")
-        old = dest.with_name(f".{dest.name}.old")
-        shutil.rmtree(old, ignore_errors=True)
-        if dest.exists():
-            dest.rename(old)
-        stage.rename(dest)
-        shutil.rmtree(old, ignore_errors=True)
+        replace_dir(stage, dest)
     finally:
         shutil.rmtree(stage, ignore_errors=True)
     return dest
+
+
+def replace_dir(stage: Path, dest: Path) -> None:
+    """Moves the finished folder STAGE into place as DEST, replacing any DEST: a kill at any point
+    leaves DEST whole, old or new (or, between the two renames, DEST's old copy beside it)."""
+    old = dest.with_name(f".{dest.name}.old")
+    shutil.rmtree(old, ignore_errors=True)
+    if dest.exists():
+        dest.rename(old)
+    stage.rename(dest)
+    shutil.rmtree(old, ignore_errors=True)
 
 
 def main(argv=None) -> int:

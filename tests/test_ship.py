@@ -24,6 +24,7 @@ def _run(folder: Path, status: str) -> tuple[np.ndarray, np.ndarray]:
     model.save(folder / "model.keras")
     (folder / "run.json").write_text(json.dumps(
         {"status": status, "args": {"config": TINY_CONFIG, "model": "paper_cnn"}}))
+    (folder / "metrics.csv").write_text("epoch,loss,val_accuracy\n0,1.39,0.5\n")
     return model.predict(x, verbose=0), x
 
 
@@ -39,6 +40,7 @@ def test_a_finished_run_ships_with_its_calibration_and_test_metrics(tiny_data_di
     calibration = json.loads((dest / "calibration.json").read_text())
     assert calibration["model_sha256"] == runs.model_digest(dest)
     assert calibration["fitted_on"] == {"config": TINY_CONFIG, "split": "validation", "n": 16}
+    assert (dest / "metrics.csv").read_text() == (tmp_path / "run" / "metrics.csv").read_text()
     metrics = json.loads((dest / "metrics.json").read_text())
     assert (metrics["split"], metrics["n"], metrics["model_dir"]) == ("test", 16, str(dest))
 
@@ -54,6 +56,10 @@ def test_an_unfinished_run_is_refused_and_the_shipped_folder_kept(tmp_path, caps
     assert (dest / "model.keras").read_text() == "the network shipped before"
 
 
-def test_a_folder_without_a_network_is_refused(tmp_path, capsys):
+def test_a_folder_without_a_network_or_its_history_is_refused(tmp_path, capsys):
     assert ship.main([str(tmp_path), "--data_dir", str(tmp_path)]) == 1
     assert "no model.keras" in capsys.readouterr().err
+    _run(tmp_path / "run", "finished")
+    (tmp_path / "run" / "metrics.csv").unlink()
+    assert ship.main([str(tmp_path / "run"), "--data_dir", str(tmp_path)]) == 1
+    assert "has no metrics.csv, the training history" in capsys.readouterr().err
