@@ -23,7 +23,12 @@ CHANCE_SE = 3.0  # at chance: ROC AUC within 3 standard errors of 0.5
 def study_metrics(eval_dir: str, config: str) -> dict | None:
     """Returns EVAL/<config>/metrics.json, None if there is none; raises ValueError if it is not
     an evaluation of a network trained on that config, on that config."""
-    path = os.path.join(eval_dir, config, "metrics.json")
+    return config_metrics(os.path.join(eval_dir, config, "metrics.json"), config)
+
+
+def config_metrics(path: str, config: str) -> dict | None:
+    """Returns the metrics.json at PATH, None if there is none; raises ValueError if it is not an
+    evaluation of a network trained on `config`, on `config`."""
     if not os.path.isfile(path):
         return None
     with open(path) as f:

@@ -1,7 +1,7 @@
 """The paper's whole study, resumable: build, train and evaluate every config, then draw Fig. 4.
 
     python scripts/reproduce.py WORK [--configs C ...] [--status] [--build_workers N] [--fit_args "..."]
-        [--ship DIR]
+        [--ship DIR] [--carry DIR]
 
 For each config (default: the paper's 12 and nsub_p01_dim) three steps, each skipped when done:
 - build: WORK/data/substructure/<config>/<version>/ holds a complete, full-size build;
@@ -9,7 +9,11 @@ For each config (default: the paper's 12 and nsub_p01_dim) three steps, each ski
   another schedule (epochs, fine-tune epochs) is reported and left alone, never mixed in;
 - evaluate: WORK/eval/<config>/metrics.json is newer than the run's model.keras;
 - ship (with --ship DIR, e.g. training/shipped): DIR/<config> holds the finished run's network
-  (its run.json is the run's), made by scripts/ship.py.
+  (its run.json is the run's), made by scripts/ship.py. A config whose network DIR already holds,
+  finished with the study's schedule, is done on any machine: its metrics are DIR/<config>'s.
+With --carry DIR (e.g. training/progress) each unfinished fit's resume state is copied into
+DIR/<config> after each epoch, and put back into a WORK that has no run of that config: commit DIR
+to go on with a fit on another machine (the build is remade there, example for example).
 Then the comparison figures in WORK/figures, and there paper_statements.md: the paper's statements
 judged on the evaluations (scripts/paper_statements.py). Before each step it prints what is done, what is
 left and the expected time of the rest, from the step times measured in WORK/timings.json (or,
@@ -23,12 +27,15 @@ import csv
 import functools
 import json
 import shlex
+import shutil
 import subprocess
 import sys
 import time
 from pathlib import Path
 
 import paper_statements
+import ship
+from training import fit
 
 PAPER_CONFIGS = ["single_p01", "single_p10", "single_p33", "nsub_p01", "nsub_p10", "nsub_p33",
                  "fsub_p01", "fsub_p10", "fsub_p33", "single_p10_l005", "single_p10_l010",
@@ -40,6 +47,7 @@ SCHEDULE = (100, 30)  # lens-fit's default schedule, the paper's: 100 epochs + u
 # Step times before any are measured in WORK: on the project's 2-core VM (2026-12-16) a full
 # build took 23.5 min (docs/RESULTS.md) and lens-fit's 80,000-image epochs about 130 s
 # (1 replica, batch 64, d4). An evaluation of a 10,000-image test split takes about a minute.
+RESUME_FILES = ("run.json", "metrics.csv", "model.keras", "backup")  # what lens-fit resumes from
 DEFAULT_SECONDS = {"build": 23.5 * 60, "epoch": 130.0, "evaluate": 90.0, "ship": 150.0}
 # The paper's Fig. 4 panels, and the axes beyond it.
 FIGURES = {
@@ -56,10 +64,12 @@ FIGURES = {
 class Study:
     """The files of a study in WORK, and what they say is done."""
 
-    def __init__(self, work: Path, schedule: tuple[int, int] = SCHEDULE, shipped: Path | None = None):
+    def __init__(self, work: Path, schedule: tuple[int, int] = SCHEDULE, shipped: Path | None = None,
+                 carry: Path | None = None):
         self.work = work
         self.schedule = schedule  # (--epochs, --fine_tune_epochs) of the study's fits
         self.shipped = shipped  # where finished networks are shipped; None: not shipped
+        self.carry = carry  # where unfinished fits' resume states are kept; None: not kept
         self.data = work / "data"
         self.timings_path = work / "timings.json"
 
@@ -76,45 +86,118 @@ class Study:
         return self.work / "runs" / config
 
     def epochs_done(self, config: str) -> int:
-        try:
-            with open(self.run(config) / "metrics.csv", newline="") as f:
-                return sum(1 for _ in csv.DictReader(f))
-        except OSError:
-            return 0
+        return epochs_in(self.run(config))
 
     def _run_record(self, config: str) -> dict:
-        try:
-            return json.loads((self.run(config) / "run.json").read_text())
-        except (OSError, ValueError):
-            return {}
+        return run_record(self.run(config))
 
-    def other_schedule(self, config: str) -> tuple[int, int] | None:
-        """Returns (epochs, fine-tune epochs) of the run in WORK/runs/<config> when they are not
-        the study's (lens-fit would refuse to resume it), else None."""
-        args = self._run_record(config).get("args")
+    def _schedule_of(self, record: dict) -> tuple[int, int] | None:
+        """Returns (epochs, fine-tune epochs) of a run.json record when they are not the study's,
+        else None (also for a record without arguments)."""
+        args = record.get("args")
         if not args:
             return None
         recorded = (args.get("epochs"), args.get("fine_tune_epochs"))
         return None if recorded == self.schedule else recorded
 
+    def other_schedule(self, config: str) -> tuple[int, int] | None:
+        """Returns (epochs, fine-tune epochs) of the run in WORK/runs/<config> when they are not
+        the study's (lens-fit would refuse to resume it), else None."""
+        if self.shipped_done(config):
+            return None  # the shipped network is the study's; WORK's run is not used
+        return self._schedule_of(self._run_record(config))
+
     def fit_done(self, config: str) -> bool:
-        return self._run_record(config).get("status") == "finished" and not self.other_schedule(config)
+        return self.shipped_done(config) or (
+            self._run_record(config).get("status") == "finished" and not self.other_schedule(config))
+
+    def shipped_done(self, config: str) -> bool:
+        """True when --ship's DIR/<config> holds a network and test metrics of a finished fit of the
+        study's schedule, and WORK holds no other run of the config (a new run is finished and
+        shipped in its place): then nothing of the config is left, not even its build."""
+        if not self.shipped:
+            return False
+        shipped = self.shipped / config
+        record = run_record(shipped)
+        if not (record.get("status") == "finished" and record.get("args") is not None
+                and self._schedule_of(record) is None and (shipped / "metrics.json").is_file()):
+            return False
+        try:
+            return (self.run(config) / "run.json").read_bytes() == (shipped / "run.json").read_bytes()
+        except FileNotFoundError:
+            return True
+
+    def evaluation(self, config: str) -> Path:
+        return self.work / "eval" / config  # lens-evaluate's --out
 
     def metrics(self, config: str) -> Path:
-        return self.work / "eval" / config / "metrics.json"
+        """Returns the path of config's test metrics: WORK's evaluation, or the shipped one when
+        WORK has none and the shipped network is done."""
+        work = self.evaluation(config) / "metrics.json"
+        if not work.is_file() and self.shipped_done(config):
+            return self.shipped / config / "metrics.json"
+        return work
 
     def evaluate_done(self, config: str) -> bool:
+        if self.shipped_done(config):
+            return True
         model = self.run(config) / "model.keras"
         return (self.metrics(config).is_file() and model.is_file()
                 and self.metrics(config).stat().st_mtime >= model.stat().st_mtime)
 
     def ship_done(self, config: str) -> bool:
+        if self.shipped_done(config):
+            return True
         shipped = self.shipped / config
         try:
             return ((shipped / "model.keras").is_file() and (shipped / "run.json").read_bytes()
                     == (self.run(config) / "run.json").read_bytes())
         except OSError:
             return False
+
+    def restore(self, config: str) -> bool:
+        """Puts the resume state kept in --carry's DIR/<config> into WORK/runs/<config> when WORK
+        holds no run of the config; returns whether it did."""
+        kept, run = self.carry / config, self.run(config)
+        if not (kept / "run.json").is_file() or run.exists():
+            return False
+        stage = run.with_name(f".{config}.restoring")
+        shutil.rmtree(stage, ignore_errors=True)
+        shutil.copytree(kept, stage)
+        stage.rename(run)
+        return True
+
+    def keep(self, config: str) -> bool:
+        """Copies the resume state of config's fit (RESUME_FILES) into --carry's DIR/<config> when
+        it holds more epochs than the copy there, or a newer run.json; returns whether it did.
+
+        lens-fit writes these files at each epoch's end, so a copy is kept only when it is whole:
+        no file changed while it was made, and the backup is at metrics.csv's last epoch. It is
+        made beside DIR/<config> and moved into place."""
+        run, kept = self.run(config), self.carry / config
+        record = run_record(run)
+        if not record or (epochs_in(run) <= epochs_in(kept) and run_record(kept) == record):
+            return False
+        before = file_stats(run)
+        stage = kept.with_name(f".{config}.keeping")
+        shutil.rmtree(stage, ignore_errors=True)
+        stage.mkdir(parents=True)
+        for name in RESUME_FILES:
+            if (run / name).is_dir():
+                shutil.copytree(run / name, stage / name)
+            elif (run / name).is_file():
+                shutil.copy2(run / name, stage / name)
+        whole = file_stats(run) == before and (
+            run_record(stage).get("status") == "finished" or fit.backup_epoch(str(stage)) == epochs_in(stage))
+        if not whole:
+            shutil.rmtree(stage)
+            return False
+        ship.replace_dir(stage, kept)
+        return True
+
+    def forget(self, config: str) -> None:
+        """Removes the resume state kept for config (its network is shipped)."""
+        shutil.rmtree(self.carry / config, ignore_errors=True)
 
     def steps(self) -> tuple[str, ...]:
         return ("build", "fit", "evaluate") + (("ship",) if self.shipped else ())
@@ -139,12 +222,20 @@ class Study:
         if (epochs := self.epochs_done(config) - before) > 0:
             self.record("epoch", (time.time() - start) / epochs)
 
+    def fit_progress(self, config: str, before: int, start: float) -> None:
+        """Records the epoch time of the fit of `config` (as record_epoch_time) and, with --carry,
+        keeps its resume state."""
+        self.record_epoch_time(config, before, start)
+        if self.carry:
+            self.keep(config)
+
     def fine_tune_epochs(self) -> tuple[float, int]:
         """Returns (the expected fine-tuning epochs of a fit, the number of finished study fits
-        that gave it): their mean, or the schedule's maximum before any has finished (early
-        stopping usually ends fine-tuning well before it)."""
-        done = [min(max(self.epochs_done(c) - self.schedule[0], 0), self.schedule[1])
-                for c in CONFIGS if self.fit_done(c)]
+        that gave it, from WORK's or the shipped training history): their mean, or the schedule's
+        maximum before any has finished (early stopping usually ends fine-tuning well before it)."""
+        histories = [max(self.epochs_done(c), epochs_in(self.shipped / c) if self.shipped else 0)
+                     for c in CONFIGS if self.fit_done(c)]
+        done = [min(e - self.schedule[0], self.schedule[1]) for e in histories if e >= self.schedule[0]]
         return (sum(done) / len(done), len(done)) if done else (float(self.schedule[1]), 0)
 
     def left(self, configs: list[str]) -> list[tuple[str, str, float]]:
@@ -153,6 +244,8 @@ class Study:
         fit_epochs = self.schedule[0] + self.fine_tune_epochs()[0]
         steps = []
         for c in configs:
+            if self.shipped_done(c):
+                continue  # its data are not needed again
             if not self.build_done(c):
                 steps.append((c, "build", t["build"]))
             if self.other_schedule(c):
@@ -166,6 +259,28 @@ class Study:
         return steps
 
 
+def run_record(run: Path) -> dict:
+    """Returns RUN/run.json, {} if there is none or it cannot be read."""
+    try:
+        return json.loads((run / "run.json").read_text())
+    except (OSError, ValueError):
+        return {}
+
+
+def epochs_in(run: Path) -> int:
+    """Returns the number of epochs in RUN/metrics.csv (0 without one)."""
+    try:
+        with open(run / "metrics.csv", newline="") as f:
+            return sum(1 for _ in csv.DictReader(f))
+    except OSError:
+        return 0
+
+
+def file_stats(folder: Path) -> dict[str, tuple[int, int]]:
+    """Returns {path: (modification time in ns, size in bytes)} of every file under FOLDER."""
+    return {str(f): (f.stat().st_mtime_ns, f.stat().st_size) for f in folder.rglob("*") if f.is_file()}
+
+
 def hours(seconds: float) -> str:
     return f"{seconds / 3600:.1f} h" if seconds >= 3600 else f"{seconds / 60:.0f} min"
 
@@ -177,6 +292,9 @@ def report(study: Study, configs: list[str]) -> list[tuple[str, str, float]]:
     pending = {(c, s) for c, s, _ in left}
     blocked = []
     for c in configs:
+        if study.shipped_done(c):
+            print(f"  {c:<16} done: shipped in {study.shipped / c}")
+            continue
         marks = []
         other = study.other_schedule(c)
         for step in study.steps():
@@ -243,6 +361,9 @@ def main(argv=None) -> int:
     p.add_argument("--fit_args", default="", help="extra lens-fit arguments, e.g. '--cpu_replicas 2'")
     p.add_argument("--ship", type=Path, metavar="DIR",
                    help="ship each finished network into DIR/<config> (e.g. training/shipped)")
+    p.add_argument("--carry", type=Path, metavar="DIR",
+                   help="keep each unfinished fit's resume state in DIR/<config> (e.g. training/progress) "
+                        "and resume from it where WORK has no run: commit DIR to go on on another machine")
     argv = list(sys.argv[1:] if argv is None else argv)
     # argparse takes a value that starts with "--" for an option: `--fit_args "--xla"` would
     # fail, so the value after --fit_args is attached to it.
@@ -251,8 +372,13 @@ def main(argv=None) -> int:
             argv[i:i + 2] = [f"--fit_args={argv[i + 1]}"]
             break
     args = p.parse_args(argv)
-    study = Study(args.work, study_schedule(args.fit_args), args.ship)
+    study = Study(args.work, study_schedule(args.fit_args), args.ship, args.carry)
     logs = args.work / "logs"
+    if study.carry:
+        for config in args.configs:
+            if study.restore(config):
+                print(f"{config}: the fit kept in {study.carry / config} ({study.epochs_done(config)} "
+                      f"epochs) goes on in {study.run(config)}")
     print(f"study in {args.work}:")
     left = report(study, args.configs)
     if args.status:
@@ -266,22 +392,23 @@ def main(argv=None) -> int:
                         f"direct_running_mode=multi_processing,direct_num_workers={args.build_workers}"],
                        logs / f"build_{config}.log")
         elif step == "fit":
-            before = study.epochs_done(config)
-            # Timed while it runs too, so that a fit stopped with its session refines the estimate.
+            # While it runs too, so that a fit stopped with its session is timed and kept.
+            progress = functools.partial(study.fit_progress, config, study.epochs_done(config), start)
             run_logged(["lens-fit", "--config", config, "--data_dir", str(study.data),
                         "--out", str(study.run(config)), *shlex.split(args.fit_args)],
-                       logs / f"fit_{config}.log",
-                       progress=functools.partial(study.record_epoch_time, config, before, start))
-            study.record_epoch_time(config, before, start)
+                       logs / f"fit_{config}.log", progress=progress)
+            progress()
             step = None
         elif step == "evaluate":
             run_logged(["lens-evaluate", "--model_dir", str(study.run(config)), "--data_dir",
-                        str(study.data), "--split", "test", "--out", str(study.metrics(config).parent)],
+                        str(study.data), "--split", "test", "--out", str(study.evaluation(config))],
                        logs / f"evaluate_{config}.log")
         elif step == "ship":
             run_logged([sys.executable, str(Path(__file__).with_name("ship.py")), str(study.run(config)),
                         "--data_dir", str(study.data), "--dest", str(study.shipped / config)],
                        logs / f"ship_{config}.log")
+            if study.carry:
+                study.forget(config)
         if step:
             study.record(step, time.time() - start)
         report(study, args.configs)
@@ -297,7 +424,7 @@ def main(argv=None) -> int:
     statements = args.work / "figures" / "paper_statements.md"
     try:
         text = paper_statements.table(
-            functools.partial(paper_statements.study_metrics, str(args.work / "eval")), CONFIGS)
+            lambda c: paper_statements.config_metrics(str(study.metrics(c)), c), CONFIGS)
     except (OSError, KeyError, ValueError) as err:
         raise SystemExit(f"reproduce: the paper's statements: {err}") from None
     statements.parent.mkdir(parents=True, exist_ok=True)

@@ -6,6 +6,8 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "scripts"))
 import reproduce  # noqa: E402
@@ -163,3 +165,61 @@ def test_a_fit_is_timed_while_it_runs(tmp_path):
     assert recorded, seen  # an epoch time was recorded before the fit ended
     assert 0.2 <= recorded[-1] <= 2.0  # 0.2 s an epoch and the start-up, over the epochs done
     assert json.loads((tmp_path / "timings.json").read_text())["epoch"] == seen[-1][0]
+
+
+def test_a_fit_kept_with_carry_goes_on_in_another_work(tiny_data_dir, tmp_path, capsys):
+    from test_training import Interrupt, fit_argv, read_rows
+    from training import fit
+    config, carry = "single_p01", tmp_path / "carry"
+    first, second = (reproduce.Study(tmp_path / w, (2, 1), carry=carry) for w in ("a", "b"))
+    argv = fit_argv(tiny_data_dir, first.run(config), "--epochs", "2", "--fine_tune_epochs", "1",
+                    "--train_examples", "5")
+    with pytest.raises(KeyboardInterrupt):  # a session's end after 2 epochs
+        fit.train(fit.make_parser().parse_args(argv), extra_callbacks=[Interrupt(2)])
+    assert first.keep(config) and not first.keep(config)  # nothing new the second time
+    assert sorted(p.name for p in (carry / config).iterdir()) == sorted(reproduce.RESUME_FILES)
+    kept = (carry / config / "metrics.csv").read_text()
+    # A copy made while lens-fit is between metrics.csv and the backup is not kept.
+    with open(first.run(config) / "metrics.csv", "a") as f:
+        f.write("2,0.5,0.0001,9.9,0.5,9.9\n")
+    assert not first.keep(config) and (carry / config / "metrics.csv").read_text() == kept
+    assert [p.name for p in carry.iterdir()] == [config]  # no staging folder left
+
+    assert second.restore(config) and not second.restore(config)  # only into a WORK without the run
+    assert second.epochs_done(config) == 2
+    argv[argv.index("--out") + 1] = str(second.run(config))
+    assert fit.main(argv) == 0
+    assert "resuming at epoch 2 of 3" in capsys.readouterr().out
+    rows = read_rows(second.run(config) / "metrics.csv")
+    assert [int(r["epoch"]) for r in rows] == [0, 1, 2] and rows[:2] == read_rows(carry / config / "metrics.csv")
+    assert second.fit_done(config) and second.keep(config)  # the finished run replaces the copy
+    assert reproduce.run_record(carry / config)["status"] == "finished"
+    second.forget(config)
+    assert not (carry / config).exists()
+
+
+def test_a_shipped_network_is_done_on_a_machine_without_its_run(tmp_path):
+    fake_done(tmp_path / "old", "nsub_p10", epochs=reproduce.SCHEDULE[0] + 6)
+    shipped = tmp_path / "shipped" / "nsub_p10"
+    shipped.mkdir(parents=True)
+    for name in ("run.json", "metrics.csv", "model.keras"):
+        (shipped / name).write_bytes((tmp_path / "old" / "runs" / "nsub_p10" / name).read_bytes())
+    (shipped / "metrics.json").write_bytes((tmp_path / "old" / "eval" / "nsub_p10" / "metrics.json").read_bytes())
+    study = reproduce.Study(tmp_path / "new", shipped=shipped.parent)
+    assert study.shipped_done("nsub_p10") and study.left(["nsub_p10"]) == []  # not even its build
+    assert study.metrics("nsub_p10") == shipped / "metrics.json"
+    assert study.fine_tune_epochs() == (6, 1)  # from the shipped training history
+    assert not reproduce.Study(tmp_path / "new").shipped_done("nsub_p10")  # without --ship
+    result = subprocess.run([sys.executable, str(ROOT / "scripts" / "reproduce.py"), str(tmp_path / "new"),
+                             "--configs", "nsub_p10", "--ship", str(shipped.parent), "--status"],
+                            capture_output=True, text=True, timeout=60)
+    assert result.returncode == 0, result.stderr
+    assert f"nsub_p10         done: shipped in {shipped}" in result.stdout
+    assert "everything is done" in result.stdout
+    # Another run of the config in WORK is trained, evaluated and shipped in its place.
+    fake_done(tmp_path / "new", "nsub_p10")
+    run = study.run("nsub_p10")
+    (run / "run.json").write_text(json.dumps({**reproduce.run_record(run), "status": "running"}))
+    (tmp_path / "new" / "eval" / "nsub_p10" / "metrics.json").unlink()
+    assert not study.shipped_done("nsub_p10")
+    assert [s for _, s, _ in study.left(["nsub_p10"])] == ["fit", "evaluate", "ship"]
