@@ -155,11 +155,15 @@ class Study:
         except OSError:
             return False
 
+    def restorable(self, config: str) -> bool:
+        """True when --carry's DIR/<config> holds a resume state and WORK no run of the config."""
+        return (self.carry / config / "run.json").is_file() and not self.run(config).exists()
+
     def restore(self, config: str) -> bool:
         """Puts the resume state kept in --carry's DIR/<config> into WORK/runs/<config> when WORK
         holds no run of the config; returns whether it did."""
         kept, run = self.carry / config, self.run(config)
-        if not (kept / "run.json").is_file() or run.exists():
+        if not self.restorable(config):
             return False
         stage = run.with_name(f".{config}.restoring")
         shutil.rmtree(stage, ignore_errors=True)
@@ -374,11 +378,13 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     study = Study(args.work, study_schedule(args.fit_args), args.ship, args.carry)
     logs = args.work / "logs"
-    if study.carry:
-        for config in args.configs:
-            if study.restore(config):
-                print(f"{config}: the fit kept in {study.carry / config} ({study.epochs_done(config)} "
-                      f"epochs) goes on in {study.run(config)}")
+    for config in args.configs if study.carry else []:
+        kept = study.carry / config
+        if args.status and study.restorable(config):  # --status changes nothing
+            print(f"{config}: a fit of {epochs_in(kept)} epochs is kept in {kept}; the study goes on from it")
+        elif not args.status and study.restore(config):
+            print(f"{config}: the fit kept in {kept} ({study.epochs_done(config)} epochs) goes on in "
+                  f"{study.run(config)}")
     print(f"study in {args.work}:")
     left = report(study, args.configs)
     if args.status:

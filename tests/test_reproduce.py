@@ -185,6 +185,12 @@ def test_a_fit_kept_with_carry_goes_on_in_another_work(tiny_data_dir, tmp_path, 
     assert not first.keep(config) and (carry / config / "metrics.csv").read_text() == kept
     assert [p.name for p in carry.iterdir()] == [config]  # no staging folder left
 
+    cmd = [sys.executable, str(ROOT / "scripts" / "reproduce.py"), str(second.work), "--configs", config,
+           "--carry", str(carry), "--fit_args", "--epochs 2 --fine_tune_epochs 1", "--status"]
+    result = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
+    assert result.returncode == 0, result.stderr
+    assert f"a fit of 2 epochs is kept in {carry / config}; the study goes on from it" in result.stdout
+    assert not second.run(config).exists()  # --status changes nothing
     assert second.restore(config) and not second.restore(config)  # only into a WORK without the run
     assert second.epochs_done(config) == 2
     argv[argv.index("--out") + 1] = str(second.run(config))
