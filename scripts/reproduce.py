@@ -57,6 +57,9 @@ FIGURES = {
     "single_correlation": (["single_p10", "single_p10_l005", "single_p10_l010"],
                            ["L = 0", 'L = 0.05"', 'L = 0.1"']),
     "null_test": (["nsub_p01", "anywhere_p01"], ["nsub 1%", "anywhere 1% (null)"]),
+    # Section III's "very similar in all three data sets", at each noise level.
+    **{f"populations_p{p}": ([f"{pop}_p{p}" for pop in ("single", "nsub", "fsub")], ["single", "nsub", "fsub"])
+       for p in ("01", "10", "33")},
     "brightness": (["nsub_p01", "nsub_p01_dim"], ["amp 1 per pixel", "amp 1 per arcsec^2"]),
 }
 
