@@ -3,7 +3,8 @@
     python scripts/reproduce.py WORK [--configs C ...] [--status] [--build_workers N] [--fit_args "..."]
         [--ship DIR] [--carry DIR]
 
-For each config (default: the paper's 12 and nsub_p01_dim) three steps, each skipped when done:
+For each config (default: the paper's 12 and nsub_p01_dim) three steps (four with --ship), each
+skipped when done:
 - build: WORK/data/substructure/<config>/<version>/ holds a complete, full-size build;
 - fit: WORK/runs/<config>/run.json says "finished" (an interrupted fit resumes); a run of
   another schedule (epochs, fine-tune epochs) is reported and left alone, never mixed in;
