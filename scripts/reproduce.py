@@ -107,13 +107,10 @@ class Study:
     def other_schedule(self, config: str) -> tuple[int, int] | None:
         """Returns (epochs, fine-tune epochs) of the run in WORK/runs/<config> when they are not
         the study's (lens-fit would refuse to resume it), else None."""
-        if self.shipped_done(config):
-            return None  # the shipped network is the study's; WORK's run is not used
         return self._schedule_of(self._run_record(config))
 
     def fit_done(self, config: str) -> bool:
-        return self.shipped_done(config) or (
-            self._run_record(config).get("status") == "finished" and not self.other_schedule(config))
+        return self._run_record(config).get("status") == "finished" and not self.other_schedule(config)
 
     def shipped_done(self, config: str) -> bool:
         """True when --ship's DIR/<config> holds a network and test metrics of a finished fit of the
@@ -143,15 +140,11 @@ class Study:
         return work
 
     def evaluate_done(self, config: str) -> bool:
-        if self.shipped_done(config):
-            return True
         model = self.run(config) / "model.keras"
         return (self.metrics(config).is_file() and model.is_file()
                 and self.metrics(config).stat().st_mtime >= model.stat().st_mtime)
 
     def ship_done(self, config: str) -> bool:
-        if self.shipped_done(config):
-            return True
         shipped = self.shipped / config
         try:
             return ((shipped / "model.keras").is_file() and (shipped / "run.json").read_bytes()
@@ -242,7 +235,7 @@ class Study:
         that gave it, from WORK's or the shipped training history): their mean, or the schedule's
         maximum before any has finished (early stopping usually ends fine-tuning well before it)."""
         histories = [max(self.epochs_done(c), epochs_in(self.shipped / c) if self.shipped else 0)
-                     for c in CONFIGS if self.fit_done(c)]
+                     for c in CONFIGS if self.fit_done(c) or self.shipped_done(c)]
         done = [min(e - self.schedule[0], self.schedule[1]) for e in histories if e >= self.schedule[0]]
         return (sum(done) / len(done), len(done)) if done else (float(self.schedule[1]), 0)
 
@@ -253,7 +246,7 @@ class Study:
         steps = []
         for c in configs:
             if self.shipped_done(c):
-                continue  # its data are not needed again
+                continue  # nothing of it is left, not even its build
             if not self.build_done(c):
                 steps.append((c, "build", t["build"]))
             if self.other_schedule(c):
