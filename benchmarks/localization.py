@@ -19,9 +19,6 @@ import sys
 import time
 
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
-# This folder's training.py would hide the `training` package (see benchmarks/training.py).
-_HERE = os.path.dirname(os.path.abspath(__file__))
-sys.path[:] = [p for p in sys.path if os.path.abspath(p or os.curdir) != _HERE]
 
 HEADS = {"two_class": "paper_cnn", "where": "paper_cnn_where"}  # head -> models registry name
 

@@ -21,11 +21,8 @@ import sys
 import time
 
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
-# This folder's training.py would hide the `training` package (see benchmarks/training.py).
-_HERE = os.path.dirname(os.path.abspath(__file__))
-sys.path[:] = [p for p in sys.path if os.path.abspath(p or os.curdir) != _HERE]
 
-import numpy as np  # noqa: E402
+import numpy as np
 
 FIRST_SEED = 4_000_000_000  # disjoint from the stored splits and from lens-fit --stream's seeds
 TWIN_NOISE_KEY = 0x7117  # the twin's noise: its own stream, independent of the image's

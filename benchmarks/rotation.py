@@ -18,14 +18,8 @@ from __future__ import annotations
 
 import argparse
 import math
-import os
-import sys
 
 import numpy as np
-
-# This folder's training.py would hide the `training` package (see benchmarks/training.py).
-_HERE = os.path.dirname(os.path.abspath(__file__))
-sys.path[:] = [p for p in sys.path if os.path.abspath(p or os.curdir) != _HERE]
 
 import lens_tfds
 from lens_tfds import example as example_lib, noise, render

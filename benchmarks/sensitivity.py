@@ -20,9 +20,6 @@ import os
 import sys
 
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
-# This folder's training.py would hide the `training` package (see benchmarks/training.py).
-_HERE = os.path.dirname(os.path.abspath(__file__))
-sys.path[:] = [p for p in sys.path if os.path.abspath(p or os.curdir) != _HERE]
 
 DEFAULT_ROWS = ("nsub_p01_dim:d4:16000", "nsub_p01_dim:rotate:16000", "nsub_p01:d4:16000",
                 "nsub_p01:rotate:16000", "nsub_p01:d4:4000", "nsub_p01:d4:64000")

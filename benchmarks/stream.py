@@ -10,7 +10,7 @@ One process, three kinds of figure:
             last two thirds of --batches batches (the first third drains what was queued during the
             start); by default W = 1 and W = one per spare core (os.cpu_count() - 1);
   * train:  examples/s that `model.fit` consumes on batches already in memory (as
-            benchmarks/training.py times it: only the model, class weights as lens-fit), timed
+            benchmarks/train_speed.py times it: only the model, class weights as lens-fit), timed
             while no worker runs.
 stream / train >= 1 means the workers keep up with the model. With W workers on a machine of
 W + 1 cores, training and simulation share the cores, so the rate of `lens-fit --stream` is
@@ -24,10 +24,6 @@ import sys
 import time
 
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
-# Run as a script, this file's folder comes first on sys.path and benchmarks/training.py would
-# hide the `training` package: drop that folder (the workers get this sys.path too).
-_HERE = os.path.dirname(os.path.abspath(__file__))
-sys.path[:] = [p for p in sys.path if os.path.abspath(p or os.curdir) != _HERE]
 
 
 def make_parser() -> argparse.ArgumentParser:

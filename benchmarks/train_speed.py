@@ -1,6 +1,6 @@
 """Training throughput (images/s) of a model on 1 and 2 replicas, beside the input pipeline's own.
 
-    python benchmarks/training.py --config single_p01 --data_dir DIR [--replicas 1 2]
+    python benchmarks/train_speed.py --config single_p01 --data_dir DIR [--replicas 1 2]
         [--variants plain xla mixed xla_mixed]
 
 Each replica count runs in a fresh process (logical CPU devices must be set before TensorFlow
@@ -25,10 +25,6 @@ import sys
 import time
 
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
-# Run as a script, this file's folder comes first on sys.path and its name would hide the
-# `training` package: drop that folder.
-_HERE = os.path.dirname(os.path.abspath(__file__))
-sys.path[:] = [p for p in sys.path if os.path.abspath(p or os.curdir) != _HERE]
 MIN_RATIO = 3.0
 VARIANTS = ("plain", "xla", "mixed", "xla_mixed")
 
