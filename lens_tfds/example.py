@@ -243,9 +243,10 @@ def render_noiseless(example: dict, config_name: str | None = None) -> np.ndarra
 
 
 def render_reference(example: dict, config_name: str | None = None, supersampling_factor: int = 8,
-                     supersampling_convolution: bool = True) -> np.ndarray:
+                     supersampling_convolution: bool = True, lens_light: dict | None = None) -> np.ndarray:
     """The same image through the plain lenstronomy path (simulation.md, "Reference rendering");
-    by default at supersampling 8 with the PSF on the fine grid, the converged render."""
+    by default at supersampling 8 with the PSF on the fine grid, the converged render. `lens_light`
+    (kwargs of a SERSIC_ELLIPSE) adds the deflector's light, which the datasets do not hold."""
     config = _geometry(config_name)
     return render.reference_image(config, *_truth(example, config), supersampling_factor=supersampling_factor,
-                                  supersampling_convolution=supersampling_convolution)
+                                  supersampling_convolution=supersampling_convolution, lens_light=lens_light)

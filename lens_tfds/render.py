@@ -333,9 +333,13 @@ def macro_image(config: VariantConfig, lens: dict, source: dict,
 # --------------------------------------------------------------------------- reference path
 
 def reference_image(config: VariantConfig, lens: dict, subhalos: dict | None, source: dict,
-                    supersampling_factor: int = 8, supersampling_convolution: bool = True) -> np.ndarray:
+                    supersampling_factor: int = 8, supersampling_convolution: bool = True,
+                    lens_light: dict | None = None) -> np.ndarray:
     """The plain lenstronomy path: one LensModel with SIE, one NFW per subhalo and CONVERGENCE,
-    and an ImageModel at uniform supersampling. Returns (n, n) counts/s per pixel."""
+    and an ImageModel at uniform supersampling. Returns (n, n) counts/s per pixel.
+
+    `lens_light`: kwargs of one SERSIC_ELLIPSE, the deflector's own light (amp in counts/s/arcsec^2
+    at R_sersic), added through the same ImageModel. The datasets hold none; real cutouts do."""
     n, dpix = config.num_pixels, config.pixel_scale
     x0 = first_pixel_centre(n, dpix)
     data = ImageData(image_data=np.zeros((n, n)), ra_at_xy_0=x0, dec_at_xy_0=x0,
@@ -359,5 +363,9 @@ def reference_image(config: VariantConfig, lens: dict, subhalos: dict | None, so
                 "supersampling_convolution": supersampling_convolution and supersampling_factor > 1,
                 "supersampling_kernel_size": kernel_size}
     model = ImageModel(data, psf, lens_model_class=LensModel(names),
-                       source_model_class=LightModel(["SERSIC_ELLIPSE"] * k), kwargs_numerics=numerics)
-    return model.image(kwargs_lens=kwargs, kwargs_source=kwargs_source)
+                       source_model_class=LightModel(["SERSIC_ELLIPSE"] * k),
+                       lens_light_model_class=LightModel(["SERSIC_ELLIPSE"] if lens_light else []),
+                       kwargs_numerics=numerics)
+    return model.image(kwargs_lens=kwargs, kwargs_source=kwargs_source,
+                       kwargs_lens_light=[lens_light] if lens_light else None,
+                       lens_light_add=bool(lens_light))

@@ -243,3 +243,54 @@ def test_lens_predict_classifies_the_cutout_of_a_survey_image(run_dir, tmp_path,
     name, index, p = out.strip().split("\t")
     assert (name, index) == (str(tmp_path / "field.fits"), "0")
     assert float(p) == pytest.approx(expected, abs=1e-5)
+
+
+def _with_lens_light(ex, ratio):
+    """Example `ex` observed with a de Vaucouleurs lens light (R_sersic = theta_E) whose surface
+    brightness at theta_E is `ratio` x the mean arc signal (sigma / p), through lenstronomy."""
+    import lens_tfds
+    from lens_tfds import noise
+    config = lens_tfds.get_config("nsub_p01")
+    lens = {k: float(v) for k, v in ex["lens"].items()}
+    sigma = float(ex["noise"]["sigma"])
+    light = {"amp": ratio * sigma / config.p / config.pixel_scale**2, "R_sersic": lens["theta_E"],
+             "n_sersic": 4.0, "e1": lens["e1"], "e2": lens["e2"],
+             "center_x": lens["center_x"], "center_y": lens["center_y"]}
+    clean = lens_tfds.render_reference(ex, lens_light=light, supersampling_factor=2)
+    without = lens_tfds.render_reference(ex, supersampling_factor=2)
+    return noise.observe(np.random.default_rng(0), config, clean, sigma), clean - without
+
+
+def test_a_bright_centre_is_lens_light_not_a_training_image():
+    import lens_tfds
+    sims = np.stack([lens_tfds.generate_example(c, "test", i)["image"].reshape(79, 79)
+                     for c in ("nsub_p01", "nsub_p33", "single_p10_l010") for i in range(20)])
+    s = predict.central_brightness(sims)
+    assert s.max() < predict.CENTRE_LIMIT  # benchmarks/lens_light.py: at most 0.31 in 1,000 a config
+    assert predict.bright_centre_warning(sims) is None
+    # Units and a sky pedestal change nothing, as they change nothing for the networks.
+    np.testing.assert_allclose(predict.central_brightness(1e3 * sims + 50.0), s, rtol=1e-4, atol=1e-6)
+    assert predict.central_brightness(_const(7.0))[0] == 0.0
+
+    ex = lens_tfds.generate_example("nsub_p01", "test", 0)
+    observed, light = _with_lens_light(ex, 0.3)
+    row, col = np.unravel_index(np.argmax(light), light.shape)  # the light sits on the lens centre
+    assert abs(col - (39 + ex["lens"]["center_x"] / (5 / 79))) <= 1
+    assert abs(row - (39 + ex["lens"]["center_y"] / (5 / 79))) <= 1
+    assert predict.central_brightness(observed[None])[0] > 1.0
+    warning = predict.bright_centre_warning(np.stack([sims[0], observed]))
+    assert warning.startswith("warning: image 1 of 2 has a bright centre") and "lens light" in warning
+
+
+def test_lens_predict_warns_of_a_bright_centre_and_still_classifies(run_dir, tmp_path, capsys):
+    import lens_tfds
+    ex = lens_tfds.generate_example("nsub_p01", "test", 1)
+    observed, _ = _with_lens_light(ex, 1.0)
+    np.save(tmp_path / "plain.npy", ex["image"].reshape(79, 79))
+    np.save(tmp_path / "lit.npy", observed.astype(np.float32))
+    files = [str(tmp_path / "plain.npy"), str(tmp_path / "lit.npy")]
+    assert predict.main(["--model_dir", str(run_dir), "--no_calibration", *files]) == 0
+    out, err = capsys.readouterr()
+    assert [line.split("\t")[0] for line in out.strip().splitlines()] == files
+    warned = [line for line in err.splitlines() if "bright centre" in line]
+    assert len(warned) == 1 and warned[0].startswith(f"lens-predict: {files[1]}: warning: the image")

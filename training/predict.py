@@ -11,7 +11,9 @@ training data's 0.0633" (within SCALE_TOLERANCE; a warning beyond 1%). Nothing i
 interpolation smooths the noise and moves the arcs by about a subhalo's signal (docs/RESULTS.md,
 "Augmentation"). Flux units do not matter to the shipped networks, which standardise each image
 (mean 0, standard deviation 1) first; the noise relative to the arcs does, and the training
-lenses have an Einstein radius of 1" and a 0.07" PSF. One line per image goes to stdout:
+lenses have an Einstein radius of 1" and a 0.07" PSF, and no light of the lens galaxy: an image
+whose centre is bright, as that light makes it, is still classified, with a warning on stderr
+(subtract the lens light first). One line per image goes to stdout:
 `file<TAB>index<TAB>p_substructure`. A bad file is reported on stderr with
 its name and the problem; the other files are still classified, and the exit status is 1.
 `--out DIR` also writes them to DIR/predictions.csv (a path ending in .csv is that file).
@@ -31,6 +33,12 @@ from training.cli import fail, positive_int
 IMAGE_SHAPE = (79, 79)  # models.INPUT_SHAPE[:2] (tested); not imported, so --help needs no Keras
 PIXEL_SCALE = 5.0 / 79  # arcsec, the datasets' (lens_tfds.config; tested)
 SCALE_TOLERANCE = 0.06  # relative; admits the common HST drizzle scales 0.06" (5.2% off) and 0.065"
+# A lens galaxy's own light, which no training image holds, makes the cutout's centre bright: within
+# CENTRE_RADIUS of it (inside every training lens's Einstein ring) the training images hold only
+# noise. CENTRE_LIMIT: simulated images reach at most 0.31 (1,000 of each config), lens light at a tenth of
+# the arcs' brightness exceeds it (docs/REAL_DATA.md, benchmarks/lens_light.py).
+CENTRE_RADIUS = 0.3  # arcsec
+CENTRE_LIMIT = 0.5
 FITS_SUFFIXES = (".fits", ".fit", ".fts", ".fits.gz", ".fit.gz", ".fts.gz")
 EXIT_BAD_FILE = 1
 EXIT_NO_NETWORK = 2
@@ -112,6 +120,12 @@ def _read_npy(path: Path) -> np.ndarray:
         raise ImageFileError(f"not a readable .npy array ({err})") from None
 
 
+def _which(indices, n: int) -> str:
+    """'image 0, 3, 7 of 12': the images of a stack of n that a message is about (ten at most)."""
+    listed = ", ".join(str(i) for i in indices[:10]) + (", ..." if len(indices) > 10 else "")
+    return f"image {listed} of {n}"
+
+
 def read_images(path, center=None, notes: list | None = None) -> np.ndarray:
     """Images of one file as a float32 stack (N, 79, 79, 1).
 
@@ -153,11 +167,36 @@ def read_images(path, center=None, notes: list | None = None) -> np.ndarray:
     data = data.astype(np.float32)
     bad = ~np.isfinite(data)
     if bad.any():
-        which = np.flatnonzero(bad.any(axis=(1, 2)))
-        listed = ", ".join(str(i) for i in which[:10]) + (", ..." if len(which) > 10 else "")
-        where = f" (image {listed} of {len(data)})" if len(data) > 1 else ""
+        where = f" ({_which(np.flatnonzero(bad.any(axis=(1, 2))), len(data))})" if len(data) > 1 else ""
         raise ImageFileError(f"{int(bad.sum())} NaN or inf pixel(s){where}")
     return data[..., None]
+
+
+def central_brightness(images: np.ndarray) -> np.ndarray:
+    """(N,) for images (N, 79, 79[, 1]): how bright each image's centre is, (mean within CENTRE_RADIUS
+    of the centre - median) / (99th percentile - median) of its pixels. Near 0 for the training
+    images; about 1 or more where a lens galaxy's light sits at the centre; 0 for a flat image.
+    Like the networks, which standardise each image, it ignores flux units and a sky pedestal."""
+    flat = images.reshape(len(images), -1)
+    rows, cols = np.indices(IMAGE_SHAPE)
+    centre = (IMAGE_SHAPE[0] - 1) / 2
+    inner = (np.hypot(rows - centre, cols - centre) * PIXEL_SCALE < CENTRE_RADIUS).ravel()
+    median = np.median(flat, axis=1)
+    top = np.percentile(flat, 99, axis=1) - median
+    return np.where(top > 0, (flat[:, inner].mean(axis=1) - median) / np.where(top > 0, top, 1), 0.0)
+
+
+def bright_centre_warning(images: np.ndarray) -> str | None:
+    """A warning naming the images of a stack whose centre is bright (`central_brightness` above
+    CENTRE_LIMIT), or None."""
+    s = central_brightness(images)
+    which = np.flatnonzero(s > CENTRE_LIMIT)
+    if not len(which):
+        return None
+    where = _which(which, len(images)) if len(images) > 1 else "the image"
+    return (f"warning: {where} has a bright centre (central_brightness up to {s[which].max():.2f}; "
+            f"training images stay under {CENTRE_LIMIT}), as a lens galaxy's own light makes it: "
+            "the networks never saw lens light, so subtract it before classifying (docs/REAL_DATA.md)")
 
 
 def predict_probabilities(model, images: np.ndarray, temperature: float | None = None,
@@ -253,7 +292,8 @@ def main(argv=None) -> int:
         notes = []
         try:
             stacks.append((name, read_images(name, args.center, notes)))
-            for note in notes:
+            notes.append(bright_centre_warning(stacks[-1][1]))
+            for note in filter(None, notes):
                 print(f"lens-predict: {name}: {note}", file=sys.stderr)
         except ImageFileError as err:
             print(f"lens-predict: {name}: {err}", file=sys.stderr)
