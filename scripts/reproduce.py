@@ -76,6 +76,7 @@ class Study:
         self.carry = carry  # where unfinished fits' resume states are kept; None: not kept
         self.data = work / "data"
         self.timings_path = work / "timings.json"
+        self._first_epoch = {}  # (config, fit start) -> (epochs, metrics.csv time) when first seen
 
     def build_done(self, config: str) -> bool:
         info = self.data / "substructure" / config / VERSION / "dataset_info.json"
@@ -218,9 +219,17 @@ class Study:
         self.timings_path.write_text(json.dumps(measured, indent=2))
 
     def record_epoch_time(self, config: str, before: int, start: float) -> None:
-        """Records the mean seconds per epoch of the fit of `config` begun at `start` (time.time())
-        with `before` epochs done, once it has finished more."""
-        if (epochs := self.epochs_done(config) - before) > 0:
+        """Records the seconds per epoch of the fit of `config` begun at `start` (time.time()) with
+        `before` epochs done, once it has finished more: from the end of the first epoch seen to
+        the latest (metrics.csv's times), so that start-up and the first pass over the data, which
+        fills the cache, do not count; until a second is seen, the mean since `start`."""
+        if (epochs := self.epochs_done(config) - before) <= 0:
+            return
+        written = (self.run(config) / "metrics.csv").stat().st_mtime
+        first_epochs, first_written = self._first_epoch.setdefault((config, start), (epochs, written))
+        if epochs > first_epochs:
+            self.record("epoch", (written - first_written) / (epochs - first_epochs))
+        else:
             self.record("epoch", (time.time() - start) / epochs)
 
     def fit_progress(self, config: str, before: int, start: float) -> None:

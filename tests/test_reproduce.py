@@ -149,8 +149,8 @@ def test_a_fit_is_timed_while_it_runs(tmp_path):
     fake_done(tmp_path, "nsub_p10", epochs=2)
     study = reproduce.Study(tmp_path)
     metrics, finished = tmp_path / "runs" / "nsub_p10" / "metrics.csv", tmp_path / "finished"
-    # A stand-in for lens-fit: three more epochs, then a while before it ends.
-    fit = (f"import time; from pathlib import Path; m = Path({str(metrics)!r})\n"
+    # A stand-in for lens-fit: a slow start, three more epochs, then a while before it ends.
+    fit = (f"import time; from pathlib import Path; m = Path({str(metrics)!r}); time.sleep(1.0)\n"
            "for e in range(2, 5):\n    time.sleep(0.2); m.write_text(m.read_text() + f'{e},1.0\\n')\n"
            f"time.sleep(1.5); Path({str(finished)!r}).touch()")
     seen = []
@@ -163,7 +163,8 @@ def test_a_fit_is_timed_while_it_runs(tmp_path):
     reproduce.run_logged([sys.executable, "-c", fit], tmp_path / "fit.log", progress=progress, every=0.1)
     recorded = [t for t, ended in seen if not ended and t != reproduce.DEFAULT_SECONDS["epoch"]]
     assert recorded, seen  # an epoch time was recorded before the fit ended
-    assert 0.2 <= recorded[-1] <= 2.0  # 0.2 s an epoch and the start-up, over the epochs done
+    assert 0.6 <= recorded[0] <= 2.0  # one epoch seen: the mean since the start, start-up and all
+    assert 0.15 <= recorded[-1] <= 0.4  # then 0.2 s an epoch, between the epochs' ends
     assert json.loads((tmp_path / "timings.json").read_text())["epoch"] == seen[-1][0]
 
 
