@@ -7,11 +7,14 @@ registers the custom layers, so `keras.models.load_model("RUN/model.keras")` wor
 """
 from __future__ import annotations
 
+import functools
+
 from models import paper_cnn, resnet, where_cnn
 from models.paper_cnn import INPUT_SHAPE, NUM_CLASSES
 
 _REGISTRY = {
     "paper_cnn": paper_cnn.make_model,
+    "paper_cnn_bn": functools.partial(paper_cnn.make_model, dense_batchnorm=True, name="paper_cnn_bn"),
     "paper_cnn_where": where_cnn.make_model,
     "resnet": resnet.make_model,
 }

@@ -53,9 +53,13 @@ class Standardize(layers.Layer):
         return {**super().get_config(), "epsilon": self.epsilon}
 
 
-def features(inputs, dense_units: int = 75, num_dense: int = 4):
+def features(inputs, dense_units: int = 75, num_dense: int = 4, dense_batchnorm: bool = False):
     """Returns the paper's network up to its output layer: standardise, two convolutions with
-    batch norm and ReLU, flatten, `num_dense` ReLU dense layers (a (B, dense_units) tensor)."""
+    batch norm and ReLU, flatten, `num_dense` ReLU dense layers (a (B, dense_units) tensor).
+
+    dense_batchnorm: batch norm between each dense layer and its ReLU, as the convolutions have
+    it (not in the paper's Table I): it keeps the dense units from dying in training
+    (docs/RESULTS.md, "Dead units")."""
     x = Standardize(name="standardize")(inputs)
     for i, (size, stride) in enumerate([(7, 2), (4, 3)], start=1):
         x = layers.Conv2D(16, size, strides=stride, padding="valid", kernel_initializer=INIT(),
@@ -64,16 +68,27 @@ def features(inputs, dense_units: int = 75, num_dense: int = 4):
         x = layers.ReLU(name=f"relu{i}")(x)
     x = layers.Flatten(name="flatten")(x)
     for i in range(1, num_dense + 1):
-        x = layers.Dense(dense_units, activation="relu", kernel_initializer=INIT(),
-                         name=f"dense{i}")(x)
+        if dense_batchnorm:
+            x = layers.Dense(dense_units, kernel_initializer=INIT(), name=f"dense{i}_linear")(x)
+            x = layers.BatchNormalization(name=f"dense{i}_bn")(x)
+            x = layers.ReLU(name=f"dense{i}")(x)
+        else:
+            x = layers.Dense(dense_units, activation="relu", kernel_initializer=INIT(),
+                             name=f"dense{i}")(x)
     return x
 
 
+def dense_unit_layers(model: keras.Model) -> list[str]:
+    """Names of the layers whose outputs are the dense ReLU units (`features`' dense1, dense2, ...)."""
+    return [layer.name for layer in model.layers
+            if layer.name.startswith("dense") and layer.name[5:].isdigit()]
+
+
 def make_model(input_shape=INPUT_SHAPE, num_classes: int = NUM_CLASSES, dense_units: int = 75,
-               num_dense: int = 4, name: str = "paper_cnn") -> keras.Model:
+               num_dense: int = 4, dense_batchnorm: bool = False, name: str = "paper_cnn") -> keras.Model:
     """Returns the paper's CNN (uncompiled) mapping raw images to class probabilities."""
     inputs = keras.Input(shape=input_shape, name="image")
-    x = features(inputs, dense_units, num_dense)
+    x = features(inputs, dense_units, num_dense, dense_batchnorm)
     outputs = layers.Dense(num_classes, activation="softmax", kernel_initializer=INIT(),
                            name="probabilities")(x)
     return keras.Model(inputs, outputs, name=name)

@@ -62,6 +62,17 @@ def test_paper_cnn_parameter_count(cnn):
     assert trainable == 195_103
 
 
+def test_paper_cnn_bn_adds_batch_norm_before_each_dense_relu(cnn):
+    bn = models.build_model("paper_cnn_bn")
+    kinds = [type(layer).__name__ for layer in bn.layers]
+    assert kinds[kinds.index("Flatten") + 1:-1] == ["Dense", "BatchNormalization", "ReLU"] * 4
+    # Each of the 4 dense layers gains a scale and an offset per unit: 4 x 2 x 75 trainable.
+    assert sum(int(np.prod(w.shape)) for w in bn.trainable_weights) == 195_103 + 4 * 2 * 75
+    assert paper_cnn.dense_unit_layers(cnn) == paper_cnn.dense_unit_layers(bn) == [
+        "dense1", "dense2", "dense3", "dense4"]
+    assert bn.get_layer("dense1").output.shape == (None, 75)
+
+
 def test_paper_cnn_uses_glorot_normal(cnn):
     layers = [layer for layer in cnn.layers if isinstance(layer, (keras.layers.Conv2D, keras.layers.Dense))]
     assert all(isinstance(layer.kernel_initializer, keras.initializers.GlorotNormal) for layer in layers)

@@ -1,0 +1,121 @@
+"""Models of the registry trained alike on the same stored images, judged on the validation split.
+
+Each trains on lens-fit's dataset (`training.data.get_dataset`: the first --train_examples
+training images, d4, the same order and transforms for every model), with Adam at 1e-3, batch 64,
+no class weights (the splits are balanced) and `jit_compile`. Each epoch prints the validation
+AUC; the end prints the true-positive rate at 10% false positives per m_high bin and, for
+paper_cnn's family, how many units of each dense layer are alive: positive on at least one of
+the first 1,000 validation images (a dead ReLU unit gets no gradient and never fires again).
+
+    python benchmarks/compare.py --data_dir /work/data --config single_p01 \
+        --models paper_cnn paper_cnn_bn --train_examples 80000 --epochs 10
+
+`--alive MODEL.keras ...` only counts the alive units of saved networks on those images:
+
+    python benchmarks/compare.py --data_dir /work/data --config single_p01 --alive training/shipped/*/model.keras
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
+
+PROBE_IMAGES = 1000
+
+
+def alive_units(model, images) -> dict[str, list[int]]:
+    """{dense layer: [units alive, units]} over `images`, for the dense ReLU layers that
+    `models.paper_cnn.dense_unit_layers` names ({} for a model without them)."""
+    import keras
+    import numpy as np
+
+    from models.paper_cnn import dense_unit_layers
+
+    names = dense_unit_layers(model)
+    if not names:
+        return {}
+    outputs = keras.Model(model.input, [model.get_layer(n).output for n in names]).predict(
+        images, verbose=0, batch_size=500)
+    return {n: [int((np.asarray(o).max(axis=0) > 0).sum()), int(o.shape[-1])]
+            for n, o in zip(names, outputs)}
+
+
+def train_alike(names: dict[str, str], args) -> dict:
+    """Trains each registry model of {label: name} as the module says; returns {label: {"val_auc"
+    per epoch, "params", "tpr_at_fpr_0.1" per m_high bin, "alive_units"}}."""
+    import keras
+
+    import models
+    from training import data
+    from training.evaluate import predict_split
+    from training.fit import compile_model
+    from training.metrics import MASS_EDGES, roc_auc, tpr_at_fpr
+
+    split = f"train[:{args.train_examples}]"
+    probe = next(iter(data.load_split(args.config, args.data_dir, "validation").batch(PROBE_IMAGES)))[0].numpy()
+    results = {}
+    for label, name in names.items():
+        keras.utils.set_random_seed(args.seed)
+        model = compile_model(name, 1e-3, jit_compile=True)
+        ds = data.get_dataset(args.config, args.data_dir, split, args.batch_size, training=True,
+                              seed=args.seed, augmentation="d4", target=models.target(name))
+        curve = []
+        for epoch in range(args.epochs):
+            t = time.time()
+            history = model.fit(ds, epochs=1, verbose=0)
+            val = predict_split(model, args.config, args.data_dir, "validation")
+            curve.append(roc_auc(val["probs"][:, 1], val["label"]))
+            print(f"{label:12s} epoch {epoch}: loss {history.history['loss'][-1]:.4f}, "
+                  f"val AUC {curve[-1]:.4f} ({time.time() - t:.0f} s)", flush=True)
+        _, bins = tpr_at_fpr(val["probs"][:, 1], val["label"], val["m_high"], MASS_EDGES)
+        alive = alive_units(model, probe)
+        if alive:
+            print(f"{label:12s} alive units: " + ", ".join(f"{n} {a}/{u}" for n, (a, u) in alive.items()))
+        results[label] = {"val_auc": curve, "params": model.count_params(),
+                          "tpr_at_fpr_0.1": [b["tpr_at_fpr"]["0.1"] for b in bins], "alive_units": alive}
+    return results
+
+
+def parser(description: str) -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description=description)
+    p.add_argument("--data_dir", required=True)
+    p.add_argument("--config", default="nsub_p01")
+    p.add_argument("--train_examples", type=int, default=40_000)
+    p.add_argument("--epochs", type=int, default=8)
+    p.add_argument("--batch_size", type=int, default=64)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default=None, help="write the figures as JSON here")
+    return p
+
+
+def main(argv=None) -> int:
+    p = parser(__doc__.split("\n\n")[0])
+    p.add_argument("--models", nargs="+", default=["paper_cnn", "paper_cnn_bn"])
+    p.add_argument("--alive", nargs="+", metavar="MODEL", help="saved networks to count alive units of")
+    args = p.parse_args(argv)
+    from training.metrics import report_comparison
+
+    if args.alive:
+        import keras
+
+        import models  # noqa: F401  (registers the custom layers)
+        from training import data
+
+        probe = next(iter(data.load_split(args.config, args.data_dir, "validation").batch(PROBE_IMAGES)))[0]
+        print(f"dense units alive on the first {PROBE_IMAGES} {args.config} validation images")
+        for path in args.alive:
+            alive = alive_units(keras.models.load_model(path), probe.numpy())
+            print(f"{path}: " + ", ".join(f"{n} {a}/{u}" for n, (a, u) in alive.items()))
+        return 0
+
+    results = train_alike({name: name for name in args.models}, args)
+    title = f"validation AUC per epoch ({args.train_examples} training images, d4, batch {args.batch_size})"
+    report_comparison(results, "model", title, args.out, vars(args))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
