@@ -30,16 +30,28 @@ import numpy as np
 KEYS = ("image", "label", "m_high")
 
 
-def make_split(config: str, split: str, n: int, workers: int) -> dict:
-    """Returns the first n examples of `split` as {"image" (n, 79, 79, 1) float32, "label",
-    "m_high"}, made in `workers` processes, in index order."""
-    from lens_tfds.example import generate_example
+def example(config: str, split: str, index: int, exposure_time: float | None = None) -> dict:
+    """Example `index` of `split` of `config` as the builder makes it; with `exposure_time` (s),
+    the same lens and source observed for that long instead (an ablation, not a dataset config)."""
+    import dataclasses
 
+    from lens_tfds.config import get_config
+    from lens_tfds.example import example_seed, generate_example, generate_from_seed
+
+    if exposure_time is None:
+        return generate_example(config, split, index)
+    variant = dataclasses.replace(get_config(config), exposure_time=exposure_time)
+    return generate_from_seed(variant, example_seed(split, index))
+
+
+def make_split(config: str, split: str, n: int, workers: int, exposure_time: float | None = None) -> dict:
+    """Returns the first n examples of `split` as {"image" (n, 79, 79, 1) float32, "label",
+    "m_high"}, made in `workers` processes, in index order (`example`, at `exposure_time`)."""
     arrays, t0 = {k: [] for k in KEYS}, time.time()
     with multiprocessing.get_context("spawn").Pool(workers) as pool:
         for start in range(0, n, 10_000):  # a progress line per 10,000
-            jobs = [(config, split, i) for i in range(start, min(start + 10_000, n))]
-            for ex in pool.starmap(generate_example, jobs, chunksize=64):
+            jobs = [(config, split, i, exposure_time) for i in range(start, min(start + 10_000, n))]
+            for ex in pool.starmap(example, jobs, chunksize=64):
                 for k in KEYS:
                     arrays[k].append(np.asarray(ex[k]))
             print(f"  {split}: made {start + len(jobs)} of {n} ({time.time() - t0:.0f} s)", flush=True)
@@ -135,6 +147,8 @@ def main(argv=None) -> int:
     p.add_argument("--learning_rate", type=float, default=1e-3)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=os.cpu_count())
+    p.add_argument("--exposure_time", type=float, default=None,
+                   help="observe the config's lenses this long (s) instead of its 1000 s: an ablation")
     p.add_argument("--out", required=True, help="folder for the best models and search.json")
     args = p.parse_args(argv)
 
@@ -149,8 +163,8 @@ def main(argv=None) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     print(f"Keras {keras.__version__} on {keras.backend.backend()}; {args.workers} processes", flush=True)
-    train = make_split(args.config, "train", args.train_examples, args.workers)
-    val = make_split(args.config, "validation", args.val_examples, args.workers)
+    train = make_split(args.config, "train", args.train_examples, args.workers, args.exposure_time)
+    val = make_split(args.config, "validation", args.val_examples, args.workers, args.exposure_time)
     results = {name: train_candidate(name, train, val, args, out) for name in args.models}
     for name, r in results.items():
         print(f"{name}: {r['params']:,} parameters, {r['images_per_s']:.0f} images/s (median epoch)")

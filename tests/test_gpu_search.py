@@ -48,3 +48,19 @@ def test_a_tiny_search_trains_saves_and_reports(tmp_path):
     assert p.shape == (4, 2) and np.allclose(p.sum(1), 1, rtol=1e-5)
     with pytest.raises(SystemExit):
         gpu_search.main(["--models", "paper_cnn_where", "--out", str(out)])
+
+
+def test_a_longer_exposure_observes_the_same_lens_with_less_noise():
+    import lens_tfds
+
+    plain = gpu_search.example("nsub_p01", "train", 1)
+    np.testing.assert_array_equal(plain["image"], lens_tfds.generate_example("nsub_p01", "train", 1)["image"])
+    long = gpu_search.example("nsub_p01", "train", 1, exposure_time=1e5)
+    assert long["m_high"] == plain["m_high"] and long["label"] == plain["label"] == 1
+    assert float(long["noise"]["exposure_time"]) == 1e5
+    clean = lens_tfds.render_noiseless(plain)
+    np.testing.assert_allclose(lens_tfds.render_noiseless(long), clean)  # the same truth
+    arcs = clean > 0.1 * clean.max()
+    rms = [np.sqrt(np.mean((ex["image"].reshape(clean.shape) - clean)[arcs] ** 2)) for ex in (plain, long)]
+    # At 1% Gaussian noise the Poisson part dominates at 1000 s; 100 times the counts cut it tenfold.
+    assert rms[1] < 0.6 * rms[0], rms
