@@ -34,9 +34,9 @@ IMAGE_SHAPE = (79, 79)  # models.INPUT_SHAPE[:2] (tested); not imported, so --he
 PIXEL_SCALE = 5.0 / 79  # arcsec, the datasets' (lens_tfds.config; tested)
 SCALE_TOLERANCE = 0.06  # relative; admits the common HST drizzle scales 0.06" (5.2% off) and 0.065"
 # A lens galaxy's own light, which no training image holds, makes the cutout's centre bright: within
-# CENTRE_RADIUS of it (inside every training lens's Einstein ring) the training images hold only
-# noise. CENTRE_LIMIT: simulated images reach at most 0.31 (1,000 of each config), lens light at a tenth of
-# the arcs' brightness exceeds it (docs/REAL_DATA.md, benchmarks/lens_light.py).
+# CENTRE_RADIUS of it (inside every training lens's Einstein ring) the training images hold almost
+# only noise. CENTRE_LIMIT lies above every simulated image and below lens light of a tenth of the
+# arcs' brightness (docs/REAL_DATA.md, benchmarks/lens_light.py).
 CENTRE_RADIUS = 0.3  # arcsec
 CENTRE_LIMIT = 0.5
 FITS_SUFFIXES = (".fits", ".fit", ".fts", ".fits.gz", ".fit.gz", ".fts.gz")
