@@ -30,28 +30,28 @@ import numpy as np
 KEYS = ("image", "label", "m_high")
 
 
-def example(config: str, split: str, index: int, exposure_time: float | None = None) -> dict:
-    """Example `index` of `split` of `config` as the builder makes it; with `exposure_time` (s),
-    the same lens and source observed for that long instead (an ablation, not a dataset config)."""
+def variant(config: str, exposure_time: float | None = None):
+    """The VariantConfig of `config`; with `exposure_time` (s), the same lenses and sources
+    observed for that long instead (an ablation, not a dataset config)."""
     import dataclasses
 
     from lens_tfds.config import get_config
-    from lens_tfds.example import example_seed, generate_example, generate_from_seed
 
-    if exposure_time is None:
-        return generate_example(config, split, index)
-    variant = dataclasses.replace(get_config(config), exposure_time=exposure_time)
-    return generate_from_seed(variant, example_seed(split, index))
+    base = get_config(config)
+    return base if exposure_time is None else dataclasses.replace(base, exposure_time=exposure_time)
 
 
 def make_split(config: str, split: str, n: int, workers: int, exposure_time: float | None = None) -> dict:
     """Returns the first n examples of `split` as {"image" (n, 79, 79, 1) float32, "label",
-    "m_high"}, made in `workers` processes, in index order (`example`, at `exposure_time`)."""
-    arrays, t0 = {k: [] for k in KEYS}, time.time()
+    "m_high"}, made in `workers` processes, in index order (`variant(config, exposure_time)`; by
+    default the builder's own examples)."""
+    from lens_tfds.example import example_seed, generate_from_seed
+
+    arrays, t0, cfg = {k: [] for k in KEYS}, time.time(), variant(config, exposure_time)
     with multiprocessing.get_context("spawn").Pool(workers) as pool:
         for start in range(0, n, 10_000):  # a progress line per 10,000
-            jobs = [(config, split, i, exposure_time) for i in range(start, min(start + 10_000, n))]
-            for ex in pool.starmap(example, jobs, chunksize=64):
+            jobs = [(cfg, example_seed(split, i)) for i in range(start, min(start + 10_000, n))]
+            for ex in pool.starmap(generate_from_seed, jobs, chunksize=64):
                 for k in KEYS:
                     arrays[k].append(np.asarray(ex[k]))
             print(f"  {split}: made {start + len(jobs)} of {n} ({time.time() - t0:.0f} s)", flush=True)

@@ -53,9 +53,11 @@ def test_a_tiny_search_trains_saves_and_reports(tmp_path):
 def test_a_longer_exposure_observes_the_same_lens_with_less_noise():
     import lens_tfds
 
-    plain = gpu_search.example("nsub_p01", "train", 1)
-    np.testing.assert_array_equal(plain["image"], lens_tfds.generate_example("nsub_p01", "train", 1)["image"])
-    long = gpu_search.example("nsub_p01", "train", 1, exposure_time=1e5)
+    from lens_tfds.example import example_seed, generate_from_seed
+
+    assert gpu_search.variant("nsub_p01") == lens_tfds.get_config("nsub_p01")
+    plain = lens_tfds.generate_example("nsub_p01", "train", 1)
+    long = generate_from_seed(gpu_search.variant("nsub_p01", 1e5), example_seed("train", 1))
     assert long["m_high"] == plain["m_high"] and long["label"] == plain["label"] == 1
     assert float(long["noise"]["exposure_time"]) == 1e5
     clean = lens_tfds.render_noiseless(plain)
