@@ -43,6 +43,18 @@ def alive_units(model, images) -> dict[str, list[int]]:
             for n, o in zip(names, outputs)}
 
 
+def probe_images(args):
+    """The first PROBE_IMAGES validation images of --config, (N, 79, 79, 1) float32."""
+    from training import data
+
+    return next(iter(data.load_split(args.config, args.data_dir, "validation").batch(PROBE_IMAGES)))[0].numpy()
+
+
+def alive_line(alive: dict) -> str:
+    """'dense1 11/75, dense2 54/75, ...' of `alive_units`' result."""
+    return ", ".join(f"{n} {a}/{u}" for n, (a, u) in alive.items())
+
+
 def train_alike(names: dict[str, str], args) -> dict:
     """Trains each registry model of {label: name} as the module says; returns {label: {"val_auc"
     per epoch, "params", "tpr_at_fpr_0.1" per m_high bin, "alive_units"}}."""
@@ -55,7 +67,7 @@ def train_alike(names: dict[str, str], args) -> dict:
     from training.metrics import MASS_EDGES, roc_auc, tpr_at_fpr
 
     split = f"train[:{args.train_examples}]"
-    probe = next(iter(data.load_split(args.config, args.data_dir, "validation").batch(PROBE_IMAGES)))[0].numpy()
+    probe = probe_images(args)
     results = {}
     for label, name in names.items():
         keras.utils.set_random_seed(args.seed)
@@ -73,7 +85,7 @@ def train_alike(names: dict[str, str], args) -> dict:
         _, bins = tpr_at_fpr(val["probs"][:, 1], val["label"], val["m_high"], MASS_EDGES)
         alive = alive_units(model, probe)
         if alive:
-            print(f"{label:12s} alive units: " + ", ".join(f"{n} {a}/{u}" for n, (a, u) in alive.items()))
+            print(f"{label:12s} alive units: {alive_line(alive)}")
         results[label] = {"val_auc": curve, "params": model.count_params(),
                           "tpr_at_fpr_0.1": [b["tpr_at_fpr"]["0.1"] for b in bins], "alive_units": alive}
     return results
@@ -102,13 +114,11 @@ def main(argv=None) -> int:
         import keras
 
         import models  # noqa: F401  (registers the custom layers)
-        from training import data
 
-        probe = next(iter(data.load_split(args.config, args.data_dir, "validation").batch(PROBE_IMAGES)))[0]
+        probe = probe_images(args)
         print(f"dense units alive on the first {PROBE_IMAGES} {args.config} validation images")
         for path in args.alive:
-            alive = alive_units(keras.models.load_model(path), probe.numpy())
-            print(f"{path}: " + ", ".join(f"{n} {a}/{u}" for n, (a, u) in alive.items()))
+            print(f"{path}: {alive_line(alive_units(keras.models.load_model(path), probe))}")
         return 0
 
     results = train_alike({name: name for name in args.models}, args)

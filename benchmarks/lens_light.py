@@ -3,15 +3,17 @@ galaxy's own light, which no training image holds.
 
     python benchmarks/lens_light.py [--n 2000] [--light_n 40] [--configs single_p01 ...]
 
-The statistic is `training.predict.central_brightness`: the mean of the pixels within 0.3" of the
-image centre over the image's 99th-percentile pixel; lens-predict warns above CENTRE_LIMIT.
+The statistic is `training.predict.central_brightness`: (the mean of the pixels within 0.3" of the
+image centre - the median) / (the 99th-percentile pixel - the median); lens-predict warns above
+CENTRE_LIMIT.
 1. For each config, its distribution over `--n` test-split examples (`lens_tfds.generate_example`,
    as the builder makes them).
 2. For `--light_n` nsub_p01 test examples, the same lens rendered through lenstronomy's ImageModel
-   (`lens_tfds.render_reference`, supersampling 8) with and without one de Vaucouleurs lens light
-   (SERSIC_ELLIPSE, n = 4, R_sersic = theta_E = 1", the lens's centre and ellipticity), whose surface
-   brightness at R_sersic is RATIO x the mean arc signal; then the dataset's noise (Poisson for
-   1000 s of the whole image, the config's Gaussian sigma of the arcs alone).
+   (`lens_tfds.render_reference`, supersampling 8) with one de Vaucouleurs lens light
+   (`lens_tfds.example.lens_light`: n = 4, R_sersic = theta_E = 1", the lens's centre and
+   ellipticity), whose surface brightness at R_sersic is RATIO x the mean arc signal; then the
+   dataset's noise (Poisson for 1000 s of the whole image, the config's Gaussian sigma of the arcs
+   alone).
 """
 from __future__ import annotations
 
@@ -22,6 +24,7 @@ import numpy as np
 import lens_tfds
 from lens_tfds import noise
 from lens_tfds.config import CONFIGS
+from lens_tfds.example import lens_light
 from training.predict import CENTRE_LIMIT, central_brightness
 
 RATIOS = (0.01, 0.03, 0.1, 0.3, 1.0)  # lens light at theta_E over the mean arc signal
@@ -39,15 +42,11 @@ def with_lens_light(index: int, ratios=RATIOS) -> np.ndarray:
     at each ratio (one noise draw per ratio, seeded by the index)."""
     config = CONFIGS["nsub_p01"]
     ex = lens_tfds.generate_example("nsub_p01", "test", index)
-    lens = {k: float(v) for k, v in ex["lens"].items()}
     sigma = float(ex["noise"]["sigma"])  # the arcs' Gaussian sigma, p x their mean signal
     rng = np.random.default_rng(index)
     out = []
     for ratio in ratios:
-        light = {"amp": ratio * sigma / config.p / config.pixel_scale**2, "R_sersic": lens["theta_E"],
-                 "n_sersic": 4.0, "e1": lens["e1"], "e2": lens["e2"],
-                 "center_x": lens["center_x"], "center_y": lens["center_y"]}
-        clean = lens_tfds.render_reference(ex, lens_light=light)
+        clean = lens_tfds.render_reference(ex, lens_light=lens_light(ex, ratio))
         out.append(central_brightness(noise.observe(rng, config, clean, sigma)[None])[0])
     return np.array(out)
 

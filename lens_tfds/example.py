@@ -242,6 +242,18 @@ def render_noiseless(example: dict, config_name: str | None = None) -> np.ndarra
     return render.render(config, *_truth(example, config))
 
 
+def lens_light(example: dict, ratio: float, config_name: str | None = None) -> dict:
+    """Kwargs of a de Vaucouleurs SERSIC_ELLIPSE (n = 4, R_sersic = theta_E, the lens's centre and
+    ellipticity) for `render_reference(..., lens_light=)`: a deflector's own light, which the
+    datasets do not hold, whose surface brightness at theta_E is `ratio` x the example's mean arc
+    signal (its stored sigma / p). amp in counts/s/arcsec^2."""
+    lens = {k: float(np.asarray(example["lens"][k])) for k in ("theta_E", "e1", "e2", "center_x", "center_y")}
+    arc_mean = float(np.asarray(example["noise"]["sigma"])) / float(np.asarray(example["noise"]["p"]))
+    return {"amp": ratio * arc_mean / _geometry(config_name).pixel_scale ** 2, "R_sersic": lens["theta_E"],
+            "n_sersic": 4.0, "e1": lens["e1"], "e2": lens["e2"],
+            "center_x": lens["center_x"], "center_y": lens["center_y"]}
+
+
 def render_reference(example: dict, config_name: str | None = None, supersampling_factor: int = 8,
                      supersampling_convolution: bool = True, lens_light: dict | None = None) -> np.ndarray:
     """The same image through the plain lenstronomy path (simulation.md, "Reference rendering");

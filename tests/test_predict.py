@@ -250,13 +250,10 @@ def _with_lens_light(ex, ratio):
     brightness at theta_E is `ratio` x the mean arc signal (sigma / p), through lenstronomy."""
     import lens_tfds
     from lens_tfds import noise
+    from lens_tfds.example import lens_light
     config = lens_tfds.get_config("nsub_p01")
-    lens = {k: float(v) for k, v in ex["lens"].items()}
     sigma = float(ex["noise"]["sigma"])
-    light = {"amp": ratio * sigma / config.p / config.pixel_scale**2, "R_sersic": lens["theta_E"],
-             "n_sersic": 4.0, "e1": lens["e1"], "e2": lens["e2"],
-             "center_x": lens["center_x"], "center_y": lens["center_y"]}
-    clean = lens_tfds.render_reference(ex, lens_light=light, supersampling_factor=2)
+    clean = lens_tfds.render_reference(ex, lens_light=lens_light(ex, ratio), supersampling_factor=2)
     without = lens_tfds.render_reference(ex, supersampling_factor=2)
     return noise.observe(np.random.default_rng(0), config, clean, sigma), clean - without
 
