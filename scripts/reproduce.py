@@ -18,8 +18,8 @@ to go on with a fit on another machine (the build is remade there, example for e
 Then the comparison figures in WORK/figures, and there paper_statements.md: the paper's statements
 judged on the evaluations (scripts/paper_statements.py). Before each step it prints what is done, what is
 left and the expected time of the rest, from the step times measured in WORK/timings.json (or,
-before any, the defaults below; a fit's time per epoch is measured while it runs). `--status`
-prints that and exits.
+with --carry, those kept in DIR/timings.json, or before any the defaults below; a fit's time per
+epoch is measured while it runs). `--status` prints that and exits.
 """
 from __future__ import annotations
 
@@ -204,19 +204,32 @@ class Study:
     def steps(self) -> tuple[str, ...]:
         return ("build", "fit", "evaluate") + (("ship",) if self.shipped else ())
 
+    def _timing_paths(self) -> list[Path]:
+        """WORK/timings.json, then, with --carry, DIR/timings.json: the times measured travel with
+        the resume states, so that a new WORK's estimate starts from this machine's."""
+        return [self.timings_path] + ([self.carry / "timings.json"] if self.carry else [])
+
     def timings(self) -> dict:
-        try:
-            return {**DEFAULT_SECONDS, **json.loads(self.timings_path.read_text())}
-        except (OSError, ValueError):
-            return dict(DEFAULT_SECONDS)
+        """Returns the seconds of each step: the defaults, updated by the carried times, then by
+        WORK's."""
+        t = dict(DEFAULT_SECONDS)
+        for path in reversed(self._timing_paths()):
+            try:
+                t.update(json.loads(path.read_text()))
+            except (OSError, ValueError):
+                pass
+        return t
 
     def record(self, step: str, seconds: float) -> None:
-        """Keeps the latest measured time of a step (per epoch for fits)."""
-        measured = {}
-        if self.timings_path.is_file():
-            measured = json.loads(self.timings_path.read_text())
-        measured[step] = seconds
-        self.timings_path.write_text(json.dumps(measured, indent=2))
+        """Keeps the latest measured time of a step (per epoch for fits), in WORK and, with
+        --carry, in DIR."""
+        for path in self._timing_paths():
+            measured = {}
+            if path.is_file():
+                measured = json.loads(path.read_text())
+            measured[step] = seconds
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_text(json.dumps(measured, indent=2))
 
     def record_epoch_time(self, config: str, before: int, start: float) -> None:
         """Records the seconds per epoch of the fit of `config` begun at `start` (time.time()) with

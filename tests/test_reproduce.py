@@ -94,6 +94,23 @@ def test_what_is_left_and_its_expected_time(tmp_path):
         sum(reproduce.SCHEDULE) * reproduce.DEFAULT_SECONDS["epoch"]
 
 
+def test_step_times_travel_with_carry(tmp_path):
+    carry = tmp_path / "progress"
+    reproduce.Study(tmp_path / "a", carry=carry).record("epoch", 36.0)
+    assert json.loads((carry / "timings.json").read_text()) == {"epoch": 36.0}
+    # A new WORK with the same --carry starts its estimate from the times carried ...
+    fresh = reproduce.Study(tmp_path / "b", carry=carry)
+    assert fresh.timings() == {**reproduce.DEFAULT_SECONDS, "epoch": 36.0}
+    assert fresh.left(["nsub_p10"])[1][2] == sum(reproduce.SCHEDULE) * 36.0
+    # ... and WORK's own measurements come before them.
+    fresh.record("build", 570.0)
+    (tmp_path / "b" / "timings.json").write_text(json.dumps({"epoch": 40.0, "build": 570.0}))
+    assert fresh.timings() == {**reproduce.DEFAULT_SECONDS, "epoch": 40.0, "build": 570.0}
+    assert json.loads((carry / "timings.json").read_text()) == {"epoch": 36.0, "build": 570.0}
+    # Without --carry nothing is read or written outside WORK.
+    assert reproduce.Study(tmp_path / "c").timings() == reproduce.DEFAULT_SECONDS
+
+
 def test_a_run_of_another_schedule_is_reported_and_left_alone(tmp_path):
     for c in ("nsub_p01", "anywhere_p01"):
         fake_done(tmp_path, c)
