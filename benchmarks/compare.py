@@ -10,7 +10,8 @@ the first 1,000 validation images (a dead ReLU unit gets no gradient and never f
     python benchmarks/compare.py --data_dir /work/data --config single_p01 \
         --models paper_cnn paper_cnn_bn --train_examples 80000 --epochs 10
 
-`--alive MODEL.keras ...` only counts the alive units of saved networks on those images:
+`--alive MODEL.keras ...` only counts the alive units of saved networks on those images, and the
+share of the images to which each is blind (a whole dense layer off: the output is a constant):
 
     python benchmarks/compare.py --data_dir /work/data --config single_p01 --alive training/shipped/*/model.keras
 """
@@ -29,18 +30,19 @@ PROBE_IMAGES = 1000
 def alive_units(model, images) -> dict[str, list[int]]:
     """{dense layer: [units alive, units]} over `images`, for the dense ReLU layers that
     `models.paper_cnn.dense_unit_layers` names ({} for a model without them)."""
-    import keras
-    import numpy as np
+    from models.paper_cnn import dense_unit_outputs
 
-    from models.paper_cnn import dense_unit_layers
+    _, units = dense_unit_outputs(model, images, batch_size=500)
+    return {n: [int((u.max(axis=0) > 0).sum()), int(u.shape[-1])] for n, u in units.items()}
 
-    names = dense_unit_layers(model)
-    if not names:
-        return {}
-    outputs = keras.Model(model.input, [model.get_layer(n).output for n in names]).predict(
-        images, verbose=0, batch_size=500)
-    return {n: [int((np.asarray(o).max(axis=0) > 0).sum()), int(o.shape[-1])]
-            for n, o in zip(names, outputs)}
+
+def blind_fraction(model, images) -> float:
+    """The fraction of `images` to which the network is blind (`models.paper_cnn.blind_images`):
+    some dense layer is off in every unit, so its output is one constant for all of them."""
+    from models.paper_cnn import blind_images, dense_unit_outputs
+
+    _, units = dense_unit_outputs(model, images, batch_size=500)
+    return float(blind_images(units, len(images)).mean())
 
 
 def probe_images(args):
@@ -116,9 +118,12 @@ def main(argv=None) -> int:
         import models  # noqa: F401  (registers the custom layers)
 
         probe = probe_images(args)
-        print(f"dense units alive on the first {PROBE_IMAGES} {args.config} validation images")
+        print(f"dense units alive on the first {PROBE_IMAGES} {args.config} validation images, "
+              "and the share of those images to which the network is blind")
         for path in args.alive:
-            print(f"{path}: {alive_line(alive_units(keras.models.load_model(path), probe))}")
+            model = keras.models.load_model(path)
+            print(f"{path}: {alive_line(alive_units(model, probe))}; "
+                  f"blind to {100 * blind_fraction(model, probe):.1f}%")
         return 0
 
     results = train_alike({name: name for name in args.models}, args)

@@ -14,6 +14,7 @@ No padding, no pooling, Glorot-normal ("normal Xavier") weights: 195,103 trainab
 from __future__ import annotations
 
 import keras
+import numpy as np
 from keras import layers, ops
 
 INPUT_SHAPE = (79, 79, 1)
@@ -82,6 +83,27 @@ def dense_unit_layers(model: keras.Model) -> list[str]:
     """Names of the layers whose outputs are the dense ReLU units (`features`' dense1, dense2, ...)."""
     return [layer.name for layer in model.layers
             if layer.name.startswith("dense") and layer.name[5:].isdigit()]
+
+
+def dense_unit_outputs(model: keras.Model, images, batch_size: int = 256):
+    """The network's output on `images` (N, 79, 79, 1) as numpy (N, classes), and {dense ReLU
+    layer of `dense_unit_layers`: its units (N, units)} ({} for a network without them); one pass."""
+    names = dense_unit_layers(model)
+    if not names:
+        return np.asarray(model.predict(images, batch_size=batch_size, verbose=0)), {}
+    joint = keras.Model(model.inputs, [model.output, *(model.get_layer(n).output for n in names)])
+    output, *units = joint.predict(images, batch_size=batch_size, verbose=0)
+    return np.asarray(output), {n: np.asarray(u) for n, u in zip(names, units)}
+
+
+def blind_images(units: dict, n: int) -> np.ndarray:
+    """(n,) bool from `dense_unit_outputs`' units of n images: True where some dense ReLU layer is
+    zero in every unit. Everything after that layer is then fixed, so the network gives every such
+    image the same output, whatever it holds: it has seen nothing in it. All False without units."""
+    blind = np.zeros(n, bool)
+    for u in units.values():
+        blind |= ~(u.reshape(n, -1) > 0).any(axis=1)
+    return blind
 
 
 def make_model(input_shape=INPUT_SHAPE, num_classes: int = NUM_CLASSES, dense_units: int = 75,

@@ -73,6 +73,26 @@ def test_paper_cnn_bn_adds_batch_norm_before_each_dense_relu(cnn):
     assert bn.get_layer("dense1").output.shape == (None, 75)
 
 
+def test_a_network_with_a_dense_layer_off_is_blind_to_every_image():
+    keras.utils.set_random_seed(0)
+    model = models.build_model("paper_cnn")
+    images = np.random.default_rng(1).gamma(2.0, size=(6, 79, 79, 1)).astype(np.float32)
+    output, units = paper_cnn.dense_unit_outputs(model, images)
+    np.testing.assert_allclose(output, model.predict(images, verbose=0), atol=1e-6)
+    assert list(units) == ["dense1", "dense2", "dense3", "dense4"] and units["dense1"].shape == (6, 75)
+    assert not paper_cnn.blind_images(units, 6).any()
+    assert len(np.unique(output[:, 1].round(6))) == 6
+    # dense3 off in every unit: what follows is fixed, so every image gets dense4's bias path.
+    kernel, bias = model.get_layer("dense3").get_weights()
+    model.get_layer("dense3").set_weights([kernel, np.full_like(bias, -1e6)])
+    output, units = paper_cnn.dense_unit_outputs(model, images)
+    assert paper_cnn.blind_images(units, 6).all()
+    np.testing.assert_allclose(output, np.broadcast_to(output[0], output.shape), atol=1e-7)
+    plain = keras.Sequential([keras.Input((79, 79, 1)), keras.layers.Flatten(), keras.layers.Dense(2)])
+    output, units = paper_cnn.dense_unit_outputs(plain, images)
+    assert output.shape == (6, 2) and units == {} and not paper_cnn.blind_images(units, 6).any()
+
+
 def test_paper_cnn_uses_glorot_normal(cnn):
     layers = [layer for layer in cnn.layers if isinstance(layer, (keras.layers.Conv2D, keras.layers.Dense))]
     assert all(isinstance(layer.kernel_initializer, keras.initializers.GlorotNormal) for layer in layers)

@@ -51,8 +51,22 @@ def test_lens_predict_without_model_dir_uses_the_shipped_network(shipped, tmp_pa
     assert p[1] == pytest.approx(0.636058, abs=1e-4)
     # the same numbers as the network itself, through the stored temperature
     t = json.loads((shipped / "calibration.json").read_text())["temperature"]
-    expected = predict.predict_probabilities(runs.load_model(shipped), images[..., None], t)
+    expected, _ = predict.predict_probabilities(runs.load_model(shipped), images[..., None], t)
     np.testing.assert_allclose(p, expected, atol=1e-4)
+
+
+def test_lens_predict_names_the_images_a_shipped_network_is_blind_to(tmp_path, capsys):
+    # single_p33's network has 3 live units in dense1 (docs/RESULTS.md, "single at three noise
+    # levels"); of its test images 20 - 39, those at 22, 35, 38 and 39 turn all three off.
+    images = np.stack([lens_tfds.generate_example("single_p33", "test", i)["image"] for i in range(20, 40)])
+    np.save(tmp_path / "stack.npy", images)
+    assert predict.main(["--network", "single_p33", "--no_calibration", str(tmp_path / "stack.npy")]) == 0
+    out, err = capsys.readouterr()
+    p = np.array([float(line.split("\t")[2]) for line in out.splitlines()])
+    blind = [line for line in err.splitlines() if "blind" in line]
+    assert len(blind) == 1 and "image 2, 15, 18, 19 of 20" in blind[0] and "0.663471" in blind[0]
+    np.testing.assert_allclose(p[[2, 15, 18, 19]], 0.663471, atol=1e-6)
+    assert np.all(np.abs(np.delete(p, [2, 15, 18, 19]) - 0.663471) > 0.03)
 
 
 def test_lens_evaluate_without_model_dir_uses_the_shipped_network(shipped, tiny_data_dir, tmp_path, capsys):

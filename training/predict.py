@@ -13,7 +13,8 @@ interpolation smooths the noise and moves the arcs by about a subhalo's signal (
 (mean 0, standard deviation 1) first; the noise relative to the arcs does, and the training
 lenses have an Einstein radius of 1" and a 0.07" PSF, and no light of the lens galaxy: an image
 whose centre is bright, as that light makes it, is still classified, with a warning on stderr
-(subtract the lens light first). One line per image goes to stdout:
+(subtract the lens light first). So is an image to which the network is blind (a whole dense
+layer off: its p is a constant, no evidence either way). One line per image goes to stdout:
 `file<TAB>index<TAB>p_substructure`. A bad file is reported on stderr with
 its name and the problem; the other files are still classified, and the exit status is 1.
 `--out DIR` also writes them to DIR/predictions.csv (a path ending in .csv is that file).
@@ -200,15 +201,32 @@ def bright_centre_warning(images: np.ndarray) -> str | None:
 
 
 def predict_probabilities(model, images: np.ndarray, temperature: float | None = None,
-                          batch_size: int = 256) -> np.ndarray:
-    """Substructure probability (N,) of each image in `images` (N, 79, 79, 1).
+                          batch_size: int = 256) -> tuple[np.ndarray, np.ndarray]:
+    """Substructure probability (N,) of each image in `images` (N, 79, 79, 1), and (N,) bool: True
+    where the network is blind to the image (`models.paper_cnn.blind_images`: a whole dense layer
+    off, so the probability is the one constant it gives every such image).
 
     With a `temperature`, the softmax outputs are rescaled by it (calibration.apply_temperature).
     """
-    probs = np.asarray(model.predict(images, batch_size=batch_size, verbose=0), dtype=np.float64)
+    from models.paper_cnn import blind_images, dense_unit_outputs
+
+    probs, units = dense_unit_outputs(model, images, batch_size)
+    probs = probs.astype(np.float64)
     if temperature is not None:
         probs = calibration.apply_temperature(calibration.logits_from_probs(probs), temperature)
-    return probs[:, 1]
+    return probs[:, 1], blind_images(units, len(images))
+
+
+def blind_warning(blind: np.ndarray, p: np.ndarray) -> str | None:
+    """A warning naming the images of a stack to which the network is blind (`blind`, with their
+    probabilities `p`, from `predict_probabilities`), or None."""
+    which = np.flatnonzero(blind)
+    if not len(which):
+        return None
+    where = _which(which, len(blind)) if len(blind) > 1 else "the image"
+    return (f"warning: the network is blind to {where}: one of its dense layers is off in every "
+            f"unit, so p_substructure {p[which[0]]:.6f} is the constant it gives any such image, "
+            "whatever the image holds; it is no evidence either way (docs/REAL_DATA.md)")
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -311,10 +329,16 @@ def main(argv=None) -> int:
             model = runs.load_model(run)
         except runs.RunError as err:
             return fail("lens-predict", err, EXIT_NO_NETWORK)
-        p = predict_probabilities(model, np.concatenate([s for _, s in stacks]), temperature,
-                                  args.batch_size)
-        p = iter(p)  # in the order of the concatenation: file by file, image by image
-        rows = [(name, i, float(next(p))) for name, stack in stacks for i in range(len(stack))]
+        p, blind = predict_probabilities(model, np.concatenate([s for _, s in stacks]), temperature,
+                                         args.batch_size)
+        start = 0  # in the order of the concatenation: file by file, image by image
+        for name, stack in stacks:
+            end = start + len(stack)
+            note = blind_warning(blind[start:end], p[start:end])
+            if note:
+                print(f"lens-predict: {name}: {note}", file=sys.stderr)
+            rows += [(name, i, float(p[start + i])) for i in range(len(stack))]
+            start = end
     for name, index, prob in rows:
         print(f"{name}\t{index}\t{prob:.6f}")
     if args.out:
