@@ -187,15 +187,22 @@ def central_brightness(images: np.ndarray) -> np.ndarray:
     return np.where(top > 0, (flat[:, inner].mean(axis=1) - median) / np.where(top > 0, top, 1), 0.0)
 
 
+def _flagged(mask: np.ndarray) -> str | None:
+    """'the image' or 'image 0, 3 of 12': the True entries of a stack's (N,) `mask`; None if none."""
+    if not mask.any():
+        return None
+    return _which(np.flatnonzero(mask), len(mask)) if len(mask) > 1 else "the image"
+
+
 def bright_centre_warning(images: np.ndarray) -> str | None:
     """A warning naming the images of a stack whose centre is bright (`central_brightness` above
     CENTRE_LIMIT), or None."""
     s = central_brightness(images)
-    which = np.flatnonzero(s > CENTRE_LIMIT)
-    if not len(which):
+    bright = s > CENTRE_LIMIT
+    where = _flagged(bright)
+    if where is None:
         return None
-    where = _which(which, len(images)) if len(images) > 1 else "the image"
-    return (f"warning: {where} has a bright centre (central_brightness up to {s[which].max():.2f}; "
+    return (f"warning: {where} has a bright centre (central_brightness up to {s[bright].max():.2f}; "
             f"training images stay under {CENTRE_LIMIT}), as a lens galaxy's own light makes it: "
             "the networks never saw lens light, so subtract it before classifying (docs/REAL_DATA.md)")
 
@@ -220,12 +227,11 @@ def predict_probabilities(model, images: np.ndarray, temperature: float | None =
 def blind_warning(blind: np.ndarray, p: np.ndarray) -> str | None:
     """A warning naming the images of a stack to which the network is blind (`blind`, with their
     probabilities `p`, from `predict_probabilities`), or None."""
-    which = np.flatnonzero(blind)
-    if not len(which):
+    where = _flagged(blind)
+    if where is None:
         return None
-    where = _which(which, len(blind)) if len(blind) > 1 else "the image"
     return (f"warning: the network is blind to {where}: one of its dense layers is off in every "
-            f"unit, so p_substructure {p[which[0]]:.6f} is the constant it gives any such image, "
+            f"unit, so p_substructure {p[blind][0]:.6f} is the constant it gives any such image, "
             "whatever the image holds; it is no evidence either way (docs/REAL_DATA.md)")
 
 
