@@ -85,13 +85,22 @@ def dense_unit_layers(model: keras.Model) -> list[str]:
             if layer.name.startswith("dense") and layer.name[5:].isdigit()]
 
 
+def with_dense_units(model: keras.Model) -> tuple[keras.Model, list[str]]:
+    """A model of the same weights whose outputs are [the network's output, then the units of each
+    dense ReLU layer that `dense_unit_layers` names], and those names ([] and `model` itself for a
+    network without them)."""
+    names = dense_unit_layers(model)
+    if not names:
+        return model, []
+    return keras.Model(model.inputs, [model.output, *(model.get_layer(n).output for n in names)]), names
+
+
 def dense_unit_outputs(model: keras.Model, images, batch_size: int = 256):
     """The network's output on `images` (N, 79, 79, 1) as numpy (N, classes), and {dense ReLU
     layer of `dense_unit_layers`: its units (N, units)} ({} for a network without them); one pass."""
-    names = dense_unit_layers(model)
+    joint, names = with_dense_units(model)
     if not names:
         return np.asarray(model.predict(images, batch_size=batch_size, verbose=0)), {}
-    joint = keras.Model(model.inputs, [model.output, *(model.get_layer(n).output for n in names)])
     output, *units = joint.predict(images, batch_size=batch_size, verbose=0)
     return np.asarray(output), {n: np.asarray(u) for n, u in zip(names, units)}
 

@@ -47,6 +47,11 @@ def tables(metrics: dict) -> str:
     if cal:
         lines.append(f"Temperature fitted on validation: T = {cal['temperature']:.3f}; expected calibration "
                      f"error on test {cal['ece_raw']:.4f} raw, {cal['ece_calibrated']:.4f} calibrated.")
+    blind = metrics.get("blind")  # absent from evaluations before it was counted
+    if blind:
+        lines.append(f"Blind to {blind['n']} test images ({blind['macro_only']} macro-only, "
+                     f"{blind['substructure']} with substructure): a whole dense layer off, one "
+                     "constant p for all of them.")
     lines += ["", "| m_high bin (M_sun) | n | accuracy % | 95% interval | TPR % at FPR 1 / 5 / 10% | "
               "AUC against macro-only |", "|---|---|---|---|---|---|"]
     aucs = metrics.get("roc_auc_by_bin") or [{}] * len(metrics["substructure_bins"])

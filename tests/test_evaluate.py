@@ -169,6 +169,7 @@ def test_lens_evaluate_writes_metrics_schema_plots_and_calibration(data_dir, tmp
     assert [b["k"] for b in written["substructure_bins"]] == \
         [b["k"] for b in expected["substructure_bins"]]
     assert sum(b["n"] for b in written["delta_chi2_bins"]) == int(test["label"].sum())
+    assert written["blind"] == {"n": 0, "macro_only": 0, "substructure": 0}  # no dense ReLU units
 
     # Temperature fitted on validation, stored with the model, and lowering the validation NLL.
     stored = json.loads((run / "calibration.json").read_text())
@@ -202,6 +203,28 @@ def test_lens_evaluate_writes_metrics_schema_plots_and_calibration(data_dir, tmp
     assert evaluate.main(["--compare", *both, "--out", str(fig)]) == 0
     assert fig.read_bytes()[:4] == b"\x89PNG"
     assert "--compare is deprecated; use: lens-evaluate compare" in capsys.readouterr().err
+
+
+def test_lens_evaluate_counts_the_images_a_network_is_blind_to(data_dir, tmp_path):
+    import keras
+    import models
+    keras.utils.set_random_seed(0)
+    model = models.build_model("paper_cnn")
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "run.json").write_text(json.dumps({"config": CONFIG}))
+    model.save(run / "model.keras")
+    assert evaluate.main(["--model_dir", str(run), "--data_dir", data_dir, "--out", str(tmp_path / "a")]) == 0
+    assert json.loads((tmp_path / "a" / "metrics.json").read_text())["blind"]["n"] == 0
+    # dense2 off in every unit for every image: all six test images get one constant p.
+    kernel, bias = model.get_layer("dense2").get_weights()
+    model.get_layer("dense2").set_weights([kernel, np.full_like(bias, -1e6)])
+    model.save(run / "model.keras")
+    (run / "calibration.json").unlink()
+    assert evaluate.main(["--model_dir", str(run), "--data_dir", data_dir, "--out", str(tmp_path / "b")]) == 0
+    labels = _load(data_dir, "test")["label"]
+    assert json.loads((tmp_path / "b" / "metrics.json").read_text())["blind"] == {
+        "n": 6, "macro_only": int((labels == 0).sum()), "substructure": int((labels == 1).sum())}
 
 
 def test_lens_evaluate_errors_are_one_clear_line(data_dir, tmp_path, capsys, monkeypatch):

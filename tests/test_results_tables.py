@@ -45,6 +45,10 @@ def test_the_limit_is_tabled_beside_the_network_per_mass_and_per_evidence_bin():
     assert "| 0 - 25 | 1 | 0.0 / 0.0 / 0.0 |" in lines
     assert "| 25 - inf | 3 | - / 33.3 / 100.0 |" in lines
     assert "| 0 - inf | 4 | 50.0 | 15.0 - 85.0 | 25.0 / 50.0 / - |" in lines
+    assert not any(line.startswith("Blind to") for line in lines)  # an evaluation before the count
+    metrics["blind"] = {"n": 3, "macro_only": 1, "substructure": 2}
+    assert ("Blind to 3 test images (1 macro-only, 2 with substructure): a whole dense layer off, "
+            "one constant p for all of them.") in results_tables.tables(metrics).splitlines()
 
 
 def test_evaluations_side_by_side_are_named_by_their_folders(tmp_path, capsys):

@@ -15,8 +15,10 @@ metrics.json: "config", "split", "model_dir", "trained_on", "threshold", "n", "a
 "roc_auc", "macro_only" {n, k, accuracy, ci}, "substructure_bins" [{m_low, m_high, n, k,
 accuracy, ci}], "substructure_outside_bins", "delta_chi2_bins" [{low, high, ...}] (the last
 "high" is the string "inf"), "calibration" (see calibration.calibration_report, plus
-"fitted_on"), "plots"; with --limit N (or --limit_from) also "limit" {n, bins [{m_low, m_high, n, frac_ge_25,
-frac_ge_100}], examples [{index, m_high, delta_chi2, delta_chi2_marginal, p_substructure}],
+"fitted_on"), "blind" {n, macro_only, substructure} (images to which the network is blind:
+a whole dense layer off, one constant p; `models.paper_cnn.blind_images`), "plots"; with
+--limit N (or --limit_from) also "limit" {n, bins [{m_low, m_high, n, frac_ge_25, frac_ge_100}],
+examples [{index, m_high, delta_chi2, delta_chi2_marginal, p_substructure}],
 network_by_delta_chi2_marginal [{low, high, n, tpr_at_fpr}]} (`limit_curve`, `network_on_limit`).
 `ci` is the 95% Wilson interval [low, high]; empty bins hold n = 0 and null accuracy and ci.
 Bins are [low, high), the last one closed.
@@ -53,8 +55,8 @@ class EvaluateError(Exception):
 def predict_split(model, config: str, data_dir, split: str, batch_size: int = 256) -> dict:
     """Softmax outputs and truth for every example of a split, in the dataset's stored order.
 
-    Returns {"probs": (N, 2), "label": (N,), "m_high": (N,), "delta_chi2": (N,), "seed": (N,)}
-    as numpy.
+    Returns {"probs": (N, 2), "label": (N,), "m_high": (N,), "delta_chi2": (N,), "seed": (N,),
+    "blind": (N,) bool (`models.paper_cnn.blind_images`)} as numpy.
     Raises EvaluateError when the split cannot be loaded.
     """
     import tensorflow as tf
@@ -73,9 +75,14 @@ def predict_split(model, config: str, data_dir, split: str, batch_size: int = 25
     # Keep only fixed-shape features: the ragged subhalo catalogues cannot be batched.
     ds = ds.map(lambda ex: {k: ex[k] for k in _FEATURES}).batch(batch_size)
     ds = ds.prefetch(tf.data.AUTOTUNE)
-    out = {k: [] for k in ("probs", *_FEATURES[1:])}
+    from models.paper_cnn import blind_images, with_dense_units
+    joint, names = with_dense_units(model)
+    out = {k: [] for k in ("probs", "blind", *_FEATURES[1:])}
     for batch in tfds.as_numpy(ds):
-        out["probs"].append(np.asarray(model.predict_on_batch(batch["image"]), np.float64))
+        outputs = joint.predict_on_batch(batch["image"])  # the model itself when it has no units
+        probs, *units = outputs if names else [outputs]
+        out["probs"].append(np.asarray(probs, np.float64))
+        out["blind"].append(blind_images({n: np.asarray(u) for n, u in zip(names, units)}, len(probs)))
         for k in _FEATURES[1:]:
             out[k].append(batch[k])
     if not out["label"]:
@@ -231,6 +238,10 @@ def evaluate_run(model_dir, config: str | None, data_dir, split: str, out=None,
                "(raw softmax; temperature scaling does not move a 0.5 threshold)"}
     metrics.update(summarize(data["probs"][:, 1], data["label"], data["m_high"],
                              data["delta_chi2"], threshold))
+    # Images whose whole dense layer is off get one constant p: ties that a fixed FPR cannot split.
+    metrics["blind"] = {"n": int(data["blind"].sum()),
+                        "macro_only": int((data["blind"] & (data["label"] == 0)).sum()),
+                        "substructure": int((data["blind"] & (data["label"] == 1)).sum())}
     if limit or earlier:
         curve = earlier or marginal_limit(config, split, min(limit, int(data["label"].sum())))
         metrics["limit"] = network_on_limit(curve, data, split, metrics["fpr_thresholds"])
@@ -375,6 +386,9 @@ def main(argv=None) -> int:
           f"AUC {_fmt(metrics['roc_auc'])}, ECE {_fmt(cal['ece_raw'])} raw / "
           f"{_fmt(cal['ece_calibrated'])} at T = {cal['temperature']:.4g}; wrote {metrics['out']}",
           file=sys.stderr)
+    if metrics["blind"]["n"]:
+        print(f"lens-evaluate: the network is blind to {metrics['blind']['n']} of {metrics['n']} images "
+              "(a whole dense layer off: one constant p for all of them)", file=sys.stderr)
     return 0
 
 
