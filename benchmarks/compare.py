@@ -32,17 +32,12 @@ def alive_units(model, images) -> dict[str, list[int]]:
     `models.paper_cnn.dense_unit_layers` names ({} for a model without them)."""
     from models.paper_cnn import dense_unit_outputs
 
-    _, units = dense_unit_outputs(model, images, batch_size=500)
+    return alive_counts(dense_unit_outputs(model, images, batch_size=500)[1])
+
+
+def alive_counts(units: dict) -> dict[str, list[int]]:
+    """{dense layer: [units alive, units]} of `models.paper_cnn.dense_unit_outputs`' units."""
     return {n: [int((u.max(axis=0) > 0).sum()), int(u.shape[-1])] for n, u in units.items()}
-
-
-def blind_fraction(model, images) -> float:
-    """The fraction of `images` to which the network is blind (`models.paper_cnn.blind_images`):
-    some dense layer is off in every unit, so its output is one constant for all of them."""
-    from models.paper_cnn import blind_images, dense_unit_outputs
-
-    _, units = dense_unit_outputs(model, images, batch_size=500)
-    return float(blind_images(units, len(images)).mean())
 
 
 def probe_images(args):
@@ -116,14 +111,15 @@ def main(argv=None) -> int:
         import keras
 
         import models  # noqa: F401  (registers the custom layers)
+        from models.paper_cnn import blind_images, dense_unit_outputs
 
         probe = probe_images(args)
         print(f"dense units alive on the first {PROBE_IMAGES} {args.config} validation images, "
               "and the share of those images to which the network is blind")
         for path in args.alive:
-            model = keras.models.load_model(path)
-            print(f"{path}: {alive_line(alive_units(model, probe))}; "
-                  f"blind to {100 * blind_fraction(model, probe):.1f}%")
+            _, units = dense_unit_outputs(keras.models.load_model(path), probe, batch_size=500)
+            print(f"{path}: {alive_line(alive_counts(units))}; "
+                  f"blind to {100 * blind_images(units, len(probe)).mean():.1f}%")
         return 0
 
     results = train_alike({name: name for name in args.models}, args)
