@@ -99,9 +99,15 @@ def dense_unit_outputs(model: keras.Model, images, batch_size: int = 256):
     """The network's output on `images` (N, 79, 79, 1) as numpy (N, classes), and {dense ReLU
     layer of `dense_unit_layers`: its units (N, units)} ({} for a network without them); one pass."""
     joint, names = with_dense_units(model)
+    return split_outputs(joint.predict(images, batch_size=batch_size, verbose=0), names)
+
+
+def split_outputs(outputs, names: list[str]) -> tuple[np.ndarray, dict]:
+    """`with_dense_units`' model's outputs on a batch, as numpy: (the network's output, {dense
+    layer in `names`: its units}). Keras gives the bare output when `names` is []."""
     if not names:
-        return np.asarray(model.predict(images, batch_size=batch_size, verbose=0)), {}
-    output, *units = joint.predict(images, batch_size=batch_size, verbose=0)
+        return np.asarray(outputs), {}
+    output, *units = outputs
     return np.asarray(output), {n: np.asarray(u) for n, u in zip(names, units)}
 
 

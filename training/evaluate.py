@@ -75,14 +75,13 @@ def predict_split(model, config: str, data_dir, split: str, batch_size: int = 25
     # Keep only fixed-shape features: the ragged subhalo catalogues cannot be batched.
     ds = ds.map(lambda ex: {k: ex[k] for k in _FEATURES}).batch(batch_size)
     ds = ds.prefetch(tf.data.AUTOTUNE)
-    from models.paper_cnn import blind_images, with_dense_units
+    from models.paper_cnn import blind_images, split_outputs, with_dense_units
     joint, names = with_dense_units(model)
     out = {k: [] for k in ("probs", "blind", *_FEATURES[1:])}
     for batch in tfds.as_numpy(ds):
-        outputs = joint.predict_on_batch(batch["image"])  # the model itself when it has no units
-        probs, *units = outputs if names else [outputs]
-        out["probs"].append(np.asarray(probs, np.float64))
-        out["blind"].append(blind_images({n: np.asarray(u) for n, u in zip(names, units)}, len(probs)))
+        probs, units = split_outputs(joint.predict_on_batch(batch["image"]), names)
+        out["probs"].append(probs.astype(np.float64))
+        out["blind"].append(blind_images(units, len(probs)))
         for k in _FEATURES[1:]:
             out[k].append(batch[k])
     if not out["label"]:
