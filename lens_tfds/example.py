@@ -38,8 +38,26 @@ def _rngs(config: VariantConfig, seed: int):
     one population hold the same lenses at each noise level [choice]; noise on (config, seed)."""
     pop = zlib.crc32(config.population.encode())
     name = zlib.crc32(config.name.encode())
-    return (np.random.default_rng(np.random.SeedSequence([seed, pop])),
-            np.random.default_rng(np.random.SeedSequence([seed, pop, name, 1])))
+    return _truth_rng(config, seed), np.random.default_rng(np.random.SeedSequence([seed, pop, name, 1]))
+
+
+def _truth_rng(config: VariantConfig, seed: int) -> np.random.Generator:
+    """The generator of an example's truths, from (population, seed) only."""
+    return np.random.default_rng(np.random.SeedSequence([seed, zlib.crc32(config.population.encode())]))
+
+
+def _draw_m_high(rng: np.random.Generator, config: VariantConfig, seed: int) -> float:
+    """m_high (M_sun): the first draw of the truth generator `rng` of the example with this seed,
+    log-uniform in the seed's half ((seed // 2) % 2) for substructure (seed % 2 == 1); 0.0, drawing
+    nothing, for macro-only."""
+    return population.draw_m_high(rng, config, (seed // 2) % 2) if seed % 2 else 0.0
+
+
+def m_high_from_seed(config: VariantConfig, seed: int) -> float:
+    """The m_high (M_sun) that the example with this seed stores (its float32 value; 0.0 for
+    macro-only), without simulating the example: tens of microseconds, not a render."""
+    seed = int(seed)
+    return float(np.float32(_draw_m_high(_truth_rng(config, seed), config, seed)))
 
 
 def subhalo_lens_params(config: VariantConfig, mass, x, y) -> dict:
@@ -143,10 +161,10 @@ def _render_pair(noise_rng: np.random.Generator, config: VariantConfig, lens: di
 def generate_from_seed(config: VariantConfig, seed: int) -> dict:
     """The example of `config` with this seed: the feature dict the builder writes."""
     seed = int(seed)
-    label, half = seed % 2, (seed // 2) % 2
+    label = seed % 2
     rng, noise_rng = _rngs(config, seed)
     m_host = population.host_mass(config)
-    m_high = population.draw_m_high(rng, config, half) if label else 0.0
+    m_high = _draw_m_high(rng, config, seed)
     rejected = {k: 0 for k in REJECTION_KEYS}
     lens, src, twin, subs, masses = _draw_lens(rng, config, seed, m_high, rejected)
     observed, sigma, delta_chi2 = _render_pair(noise_rng, config, lens, subs, src, twin)
