@@ -1,6 +1,7 @@
 """Measured facts for the dataset card: per population, the subhalo statistics, the arc
-signal-to-noise, the mean arc signal under other readings of the paper's words (p's sigma is a
-fraction of it), the constraint rejections and the generation time per image.
+signal-to-noise and the Gaussian part against the shot noise at each noise level, builder
+2.0.0's mean arc signal against the region that sets sigma now, the constraint rejections and the
+generation time per image.
 
     python benchmarks/dataset_facts.py [--n 200] [--fsub_n 60] [--configs single_p01 ...]
 
@@ -16,7 +17,7 @@ import numpy as np
 import threadpoolctl
 
 import lens_tfds
-from lens_tfds import noise, placement, population
+from lens_tfds import noise, population
 from lens_tfds.config import CONFIGS
 
 
@@ -37,18 +38,19 @@ def facts(config_name: str, n: int) -> dict:
         clean = lens_tfds.render_noiseless(ex)
         lens = {k: float(v) for k, v in ex["lens"].items()}
         arcs = noise.arc_pixels(cfg, lens, clean)
-        # Other readings of the paper's "mean signal in the Einstein ring/arcs", against the spec's.
-        annulus, spec_mean = placement.annulus_mask(cfg, lens), clean[arcs].mean()
-        readings = {"the whole annulus": clean[annulus].mean() / spec_mean,
-                    "annulus pixels above 1% of its maximum":
-                        clean[annulus & (clean > 0.01 * clean[annulus].max())].mean() / spec_mean}
+        # sigma's region (the annulus since builder 3.0.0) against builder 2.0.0's arc pixels
+        region_mean = clean[noise.sigma_pixels(cfg, lens, clean)].mean()
+        readings = {"builder 2.0.0's arc pixels": clean[arcs].mean() / region_mean}
         sigma1 = float(ex["noise"]["sigma"]) / cfg.p * 0.01
-        snr = {p: np.median(clean[arcs] / np.sqrt(clean[arcs] / cfg.exposure_time + (sigma1 * p / 0.01) ** 2))
-               for p in (0.01, 0.10, 0.33)}
+        poisson_var = clean[arcs] / cfg.exposure_time
+        snr = {p: np.median(clean[arcs] / np.sqrt(poisson_var + (sigma1 * p / 0.01) ** 2)) for p in (0.01, 0.10, 0.33)}
+        # how the Gaussian part compares with the shot noise where the arcs are
+        gauss = {p: (sigma1 * p / 0.01) ** 2 / np.median(poisson_var) for p in (0.01, 0.10, 0.33)}
         rows.append(dict(label=int(ex["label"]), n_sub=int(ex["n_sub"]), f_sub=float(ex["f_sub"]),
                          m_high=float(ex["m_high"]), reduced=float(ex["subhalos"]["mass"][1:].sum()) / lens["M_host"],
                          rej_macro=int(ex["rejections"]["macro_source"]),
-                         rej_einstein=int(ex["rejections"]["einstein_radius"]), snr=snr, time=dt, readings=readings,
+                         rej_einstein=int(ex["rejections"]["einstein_radius"]), snr=snr, gauss=gauss, time=dt,
+                         readings=readings,
                          counts=float(clean.max() * cfg.exposure_time)))
     return {"config": cfg, "rows": rows}
 
@@ -77,8 +79,11 @@ def report(result: dict) -> str:
     for p in (0.01, 0.10, 0.33):
         lines.append(f"- median arc S/N per pixel at p = {p:g} (16/50/84% over images): "
                      f"{percentiles([r['snr'][p] for r in rows])}")
+    for p in (0.01, 0.10, 0.33):
+        lines.append(f"- sigma^2 / median Poisson variance in the arc pixels at p = {p:g} (16/50/84% over images): "
+                     f"{percentiles([r['gauss'][p] for r in rows])}")
     for reading in rows[0]["readings"]:
-        lines.append(f"- mean signal over {reading} / over the spec's arc pixels (16/50/84%): "
+        lines.append(f"- mean signal over {reading} / over sigma's region, the {cfg.sigma_region} (16/50/84%): "
                      f"{percentiles([r['readings'][reading] for r in rows])}")
     for name, key in (("macro model + source redrawn (no allowed position)", "rej_macro"),
                       ("positions redrawn (Einstein radius off by > 1 pixel)", "rej_einstein")):

@@ -16,6 +16,12 @@ import numpy as np
 
 POPULATIONS = ("single", "nsub", "fsub", "anywhere")
 AMP_UNITS = ("pixel", "arcsec2")
+# Where sigma = p x the mean noiseless signal is taken: "annulus", every pixel of theta_E +-
+# mask_half_width (builder 3.0.0); "arc_pixels", those above arc_fraction of its maximum (2.x).
+SIGMA_REGIONS = ("annulus", "arc_pixels")
+# M200 -> (Rs, alpha_Rs): "2019", lenstronomy's LensCosmo before 2020-12-12 (r200 from
+# 200 rho_crit,0 (1 + z)^3, builder 3.0.0); "current", today's 200 rho_crit(z_lens) (2.x).
+NFW_CONVENTIONS = ("2019", "current")
 SPLITS = {"train": 0.8, "validation": 0.1, "test": 0.1}
 
 
@@ -28,7 +34,7 @@ class VariantConfig:
 
     name: str
     population: str
-    p: float  # Gaussian sigma as a fraction of the mean arc signal
+    p: float  # Gaussian sigma as a fraction of the mean noiseless signal in `sigma_region`
     correlation_length: float = 0.0  # arcsec; 0 means white Gaussian noise
     num_pixels: int = 79
     fov: float = 5.0  # arcsec, side of the square field of view
@@ -42,7 +48,12 @@ class VariantConfig:
     # angle squared"; "arcsec2" is counts/s/arcsec^2, lenstronomy's unit since 0.6.0.
     source_amp: float = 1.0
     source_amp_unit: str = "pixel"
+    sigma_region: str = "annulus"
     concentration: float = 15.0
+    nfw_convention: str = "2019"
+    # R_sersic along the semi-major axis (lenstronomy before 2021-06-29, builder 3.0.0), or the
+    # product average sqrt(a b) (today's default, builder 2.x)
+    sersic_major_axis: bool = True
     m_min: float = 1e6  # M_sun
     m_split: float = 1e9  # M_sun, boundary of the two m_high halves
     m_range: tuple[float, float] = (1e8, 1e11)  # M_sun, range of m_high
@@ -52,7 +63,7 @@ class VariantConfig:
     fsub_target: float = 0.01
     fsub_tolerance: float = 0.0005
     ring_band: float = 0.25  # arcsec, |theta_E - r_high| <= ring_band
-    mask_half_width: float = 0.35  # arcsec, annulus theta_E +- this for threshold and arc pixels
+    mask_half_width: float = 0.35  # arcsec, annulus theta_E +- this for threshold and noise
     arc_fraction: float = 0.1  # arc pixels exceed this fraction of the annulus maximum
     num_examples: int = 100_000
 
@@ -79,6 +90,10 @@ class VariantConfig:
             problems.append(f"num_examples = {self.num_examples} must be a positive multiple of 20")
         if self.source_amp_unit not in AMP_UNITS:
             problems.append(f"source_amp_unit {self.source_amp_unit!r} is not one of {AMP_UNITS}")
+        if self.sigma_region not in SIGMA_REGIONS:
+            problems.append(f"sigma_region {self.sigma_region!r} is not one of {SIGMA_REGIONS}")
+        if self.nfw_convention not in NFW_CONVENTIONS:
+            problems.append(f"nfw_convention {self.nfw_convention!r} is not one of {NFW_CONVENTIONS}")
         if not self.source_amp > 0:
             problems.append(f"source_amp = {self.source_amp} must be positive")
         if self.psf_fwhm <= 0 or self.exposure_time <= 0:

@@ -39,6 +39,47 @@ def nfw_angles(mass, concentration: float, z_lens: float, z_source: float):
     return rs1 * scale, alpha1 * scale**2
 
 
+# lenstronomy's NFWParam.rhoc until 2020-12-12: the z = 0 critical density, h^2 M_sun / Mpc^3
+RHO_CRIT0_2019 = 2.77536627e11
+_ARCSEC = np.pi / 180 / 3600  # radians
+_LN_HALF = np.log(0.5)
+
+
+@functools.lru_cache(maxsize=None)
+def _nfw_unit_angles_2019(concentration: float, z_lens: float, z_source: float) -> tuple[float, float]:
+    lc = lens_cosmo(z_lens, z_source)
+    h = float(Planck15.H0.value) / 100
+    a_z = 1.0 / (1.0 + z_lens)
+    r200 = (3 * h / (4 * np.pi * RHO_CRIT0_2019 * 200)) ** (1 / 3) / h * a_z  # Mpc, physical, of 1 M_sun
+    c = concentration
+    rho0 = 200 / 3 * RHO_CRIT0_2019 * c**3 / (np.log(1 + c) - c / (1 + c)) * h**2 / a_z**3  # M_sun / Mpc^3
+    rs = r200 / c
+    alpha_rs = 4 * rho0 * rs**2 * (1 + _LN_HALF)  # M_sun / Mpc^2
+    return float(rs / lc.dd / _ARCSEC), float(alpha_rs / lc.sigma_crit / lc.dd / _ARCSEC)
+
+
+def nfw_angles_2019(mass, concentration: float, z_lens: float, z_source: float):
+    """lenstronomy NFW parameters of M200 masses (M_sun) as lenstronomy's
+    `LensCosmo.nfw_physical2angle` gave them when the paper was written (before 2020-12-12):
+    r200 encloses 200 x the z = 0 critical density in comoving units, a physical threshold of
+    200 rho_crit,0 (1 + z_lens)^3. Returns (Rs, alpha_Rs), arcsec, arrays like `mass`; the
+    same M^(1/3) and M^(2/3) scalings as `nfw_angles`."""
+    mass = np.asarray(mass, dtype=np.float64)
+    rs1, alpha1 = _nfw_unit_angles_2019(float(concentration), float(z_lens), float(z_source))
+    scale = np.cbrt(mass)
+    return rs1 * scale, alpha1 * scale**2
+
+
+def nfw_angles_of(convention: str, mass, concentration: float, z_lens: float, z_source: float):
+    """(Rs, alpha_Rs), arcsec, of M200 masses (M_sun) in the named convention: "2019"
+    (`nfw_angles_2019`) or "current" (`nfw_angles`, today's lenstronomy)."""
+    if convention == "2019":
+        return nfw_angles_2019(mass, concentration, z_lens, z_source)
+    if convention == "current":
+        return nfw_angles(mass, concentration, z_lens, z_source)
+    raise ValueError(f"unknown NFW convention {convention!r}; known: '2019', 'current'")
+
+
 def sigma_crit_arcsec2(z_lens: float, z_source: float) -> float:
     """Critical surface density in M_sun per arcsec^2."""
     return float(lens_cosmo(z_lens, z_source).sigma_crit_angle)

@@ -62,7 +62,8 @@ def m_high_from_seed(config: VariantConfig, seed: int) -> float:
 
 def subhalo_lens_params(config: VariantConfig, mass, x, y) -> dict:
     """Renderer inputs of a subhalo catalog (M_sun, arcsec): x, y, Rs, alpha_Rs (arcsec)."""
-    rs, alpha_rs = cosmology.nfw_angles(mass, config.concentration, config.z_lens, config.z_source)
+    rs, alpha_rs = cosmology.nfw_angles_of(config.nfw_convention, mass, config.concentration, config.z_lens,
+                                           config.z_source)
     return {"x": np.asarray(x, np.float64), "y": np.asarray(y, np.float64), "Rs": rs, "alpha_Rs": alpha_rs,
             "mass": np.asarray(mass, np.float64)}
 
@@ -263,8 +264,8 @@ def render_noiseless(example: dict, config_name: str | None = None) -> np.ndarra
 def lens_light(example: dict, ratio: float, config_name: str | None = None) -> dict:
     """Kwargs of a de Vaucouleurs SERSIC_ELLIPSE (n = 4, R_sersic = theta_E, the lens's centre and
     ellipticity) for `render_reference(..., lens_light=)`: a deflector's own light, which the
-    datasets do not hold, whose surface brightness at theta_E is `ratio` x the example's mean arc
-    signal (its stored sigma / p). amp in counts/s/arcsec^2."""
+    datasets do not hold, whose surface brightness at theta_E is `ratio` x the example's mean
+    noiseless signal over its sigma region (its stored sigma / p). amp in counts/s/arcsec^2."""
     lens = {k: float(np.asarray(example["lens"][k])) for k in ("theta_E", "e1", "e2", "center_x", "center_y")}
     arc_mean = float(np.asarray(example["noise"]["sigma"])) / float(np.asarray(example["noise"]["p"]))
     return {"amp": ratio * arc_mean / _geometry(config_name).pixel_scale ** 2, "R_sersic": lens["theta_E"],

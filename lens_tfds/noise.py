@@ -19,9 +19,17 @@ def arc_pixels(config: VariantConfig, lens: dict, image: np.ndarray) -> np.ndarr
     return annulus & (image > config.arc_fraction * image[annulus].max())
 
 
+def sigma_pixels(config: VariantConfig, lens: dict, image: np.ndarray) -> np.ndarray:
+    """(n, n) bool: the pixels whose mean noiseless signal sets sigma, `config.sigma_region`:
+    the whole annulus theta_E +- mask_half_width, or its arc pixels (`arc_pixels`)."""
+    if config.sigma_region == "arc_pixels":
+        return arc_pixels(config, lens, image)
+    return placement.annulus_mask(config, lens)
+
+
 def gaussian_sigma(config: VariantConfig, lens: dict, image: np.ndarray) -> float:
-    """sigma = p * mean noiseless signal in the arc pixels (counts/s)."""
-    return float(config.p * image[arc_pixels(config, lens, image)].mean())
+    """sigma = p * mean noiseless signal (counts/s) over `sigma_pixels`."""
+    return float(config.p * image[sigma_pixels(config, lens, image)].mean())
 
 
 def poisson(rng: np.random.Generator, image: np.ndarray, exposure_time: float) -> np.ndarray:

@@ -98,7 +98,8 @@ def source_map(example: dict, config, half_width: float = SOURCE_HALF_WIDTH,
     c = (np.arange(n) + 0.5) / n * 2 * half_width - half_width
     bx, by = np.meshgrid(c, c)
     _, _, src = _truth(example, config)
-    return render.surface_brightness(bx, by, src), [-half_width, half_width, -half_width, half_width]
+    return (render.surface_brightness(bx, by, src, config.sersic_major_axis),
+            [-half_width, half_width, -half_width, half_width])
 
 
 def smooth_caustics(example: dict, config):

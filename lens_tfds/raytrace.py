@@ -5,8 +5,8 @@ Each formula is lenstronomy's, term for term (the tests compare them on random i
 - SIE: `NIE` with lenstronomy's SIE smoothing (`s_scale` = 1e-10) and its `param_conv`;
 - NFW: `NFW.derivatives`, summed over halos (exact in `deflect`; from a table of its g(u) / u^2
   within 2e-7 in `nfw_accumulate`, which the renderer, the field and the sheet use);
-- SERSIC_ELLIPSE: `SersicElliptic.function` (product-average radius, lenstronomy's inner
-  smoothing, zero beyond 1000 R_sersic).
+- SERSIC_ELLIPSE: `SersicElliptic.function` (the product-average radius or, with
+  `sersic_major_axis`, the semi-major one; lenstronomy's inner smoothing, zero beyond 1000 R_sersic).
 Parameters travel as small float arrays made by `sie_params`, `nfw_params` and `sersic_params`,
 so one compiled function serves every truth. Units: arcsec, counts/s/arcsec^2.
 """
@@ -18,6 +18,7 @@ import numba
 import numpy as np
 from lenstronomy.LensModel.lens_model import LensModel
 from lenstronomy.LightModel.light_model import LightModel
+from lenstronomy.Util import param_util
 
 _LN_HALF = np.log(0.5)
 
@@ -51,15 +52,17 @@ def nfw_params(x, y, Rs, alpha_Rs) -> np.ndarray:
                                           rs, norm], axis=1))
 
 
-def sersic_params(source: dict) -> np.ndarray:
+def sersic_params(source: dict, major_axis: bool = False) -> np.ndarray:
     """(C, 11) rows [center_x, center_y, a11, a12, a21, a22, R_sersic, b_n, 1/n, amp, smoothing]:
-    the linear map to lenstronomy's product-average elliptical coordinates and the profile
-    constants (radii floored at lenstronomy's smoothing, arcsec)."""
+    the linear map to lenstronomy's elliptical coordinates (product average, or with
+    `major_axis` the semi-major axis, as `sersic_major_axis=True`) and the profile constants
+    (radii floored at lenstronomy's smoothing, arcsec)."""
     sersic = _sersic_profile()
-    if sersic._sersic_major_axis:
-        raise NotImplementedError("the kernel follows lenstronomy's product-average Sersic radius")
     e1, e2 = np.asarray(source["e1"], np.float64), np.asarray(source["e2"], np.float64)
     norm = np.sqrt(np.maximum(np.abs(1 - e1**2 - e2**2), 0.000001))
+    if major_axis:
+        # lenstronomy's major-axis radius is the product-average one over sqrt(q)
+        norm = norm * np.sqrt(param_util.ellipticity2phi_q(e1, e2)[1])
     n = np.asarray(source["n_sersic"], np.float64)
     out = np.empty((len(e1), 11))  # filled column by column, cheaper than np.stack (docs/BENCHMARKS.md)
     out[:, 0], out[:, 1] = source["center_x"], source["center_y"]

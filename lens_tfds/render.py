@@ -41,7 +41,8 @@ class Numerics:
     """Settings of the fast renderer (the dataset card, "Numerics", gives the reasons).
 
     levels: rays per pixel side, starting at 1 (the pixel centre); the PSF acts on the last grid.
-    tolerance: one per step up, in units of the first-level image's mean over the arc pixels: a
+    tolerance: one per step up, in units of the first-level image's mean over the pixels that
+        set sigma (`noise.sigma_pixels`: the annulus, or the arc pixels for builder 2.x): a
         pixel moves up while its mean changes by more (for the first step, while the midpoint
         rule's error estimate, Laplacian / 24, exceeds it).
     subgrid_tolerance: below the last level, a pixel also moves up while the midpoint-rule error
@@ -56,7 +57,7 @@ class Numerics:
     tolerance: tuple[float, ...] = (2e-3, 2e-3, 4.8e-2)
     subgrid_tolerance: float = 1.2e-2
     light_mass: float = 1e8
-    field_step: int = 5
+    field_step: int = 2
     exact_radius: float = 8.0
 
     def __post_init__(self):
@@ -130,9 +131,11 @@ def subhalo_field(config: VariantConfig, subhalos: dict, numerics: Numerics = DE
     return _FIELD_CACHE[0][1]
 
 
-def surface_brightness(bx, by, source: dict):
-    """Source surface brightness (counts/s/arcsec^2) at source-plane points (bx, by)."""
-    return raytrace.sersic(np.asarray(bx, np.float64), np.asarray(by, np.float64), raytrace.sersic_params(source))
+def surface_brightness(bx, by, source: dict, major_axis: bool):
+    """Source surface brightness (counts/s/arcsec^2) at source-plane points (bx, by), R_sersic
+    along the semi-major axis if `major_axis` (`VariantConfig.sersic_major_axis`)."""
+    return raytrace.sersic(np.asarray(bx, np.float64), np.asarray(by, np.float64),
+                           raytrace.sersic_params(source, major_axis))
 
 
 # --------------------------------------------------------------------------- fast renderer
@@ -285,7 +288,7 @@ def render(config: VariantConfig, lens: dict, subhalos: dict | None, source: dic
         halos, fo, fd = sub.heavy, sub.origin, sub.spacing
         if len(sub.light):
             fx, fy = sub.fx, sub.fy
-    sie, src = raytrace.sie_params(lens), raytrace.sersic_params(source)
+    sie, src = raytrace.sie_params(lens), raytrace.sersic_params(source, config.sersic_major_axis)
     smooth_x, smooth_y = np.empty((n + 4, n + 4)), np.empty((n + 4, n + 4))
     bx, by = np.empty(n * n), np.empty(n * n)
     raytrace.trace_centres(n, grid.x0, grid.dpix, sie, halos, fx, fy, fo, fd, smooth_x, smooth_y, bx, by)
@@ -303,8 +306,9 @@ def render(config: VariantConfig, lens: dict, subhalos: dict | None, source: dic
     change = _midpoint_error(sb0.reshape(n, n)).ravel()
     image = grid.blur_low @ sb0.reshape(n, n) @ grid.blur_low.T
     mean = sb0.copy()
-    arcs = image[noise.arc_pixels(config, lens, image)]
-    reference = arcs.mean() if len(arcs) and arcs.mean() > 0 else mean.max()
+    # tolerances in units of the signal that sets the noise, so the error stays a share of sigma
+    region = image[noise.sigma_pixels(config, lens, image)]
+    reference = region.mean() if len(region) and region.mean() > 0 else mean.max()
     pixels = np.flatnonzero(change > numerics.tolerance[0] * reference)
     for step, s in enumerate(levels[1:], start=1):
         if not len(pixels):
@@ -363,7 +367,8 @@ def reference_image(config: VariantConfig, lens: dict, subhalos: dict | None, so
                 "supersampling_convolution": supersampling_convolution and supersampling_factor > 1,
                 "supersampling_kernel_size": kernel_size}
     model = ImageModel(data, psf, lens_model_class=LensModel(names),
-                       source_model_class=LightModel(["SERSIC_ELLIPSE"] * k),
+                       source_model_class=LightModel(["SERSIC_ELLIPSE"] * k, profile_kwargs_list=[
+                           {"sersic_major_axis": config.sersic_major_axis}] * k),
                        lens_light_model_class=LightModel(["SERSIC_ELLIPSE"] if lens_light else []),
                        kwargs_numerics=numerics)
     return model.image(kwargs_lens=kwargs, kwargs_source=kwargs_source,

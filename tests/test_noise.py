@@ -1,4 +1,4 @@
-"""Noise statistics: exact Poisson, sigma = p x arc mean, and the separable GP covariance."""
+"""Noise statistics: exact Poisson, sigma = p x annulus mean, and the separable GP covariance."""
 import dataclasses
 
 import numpy as np
@@ -29,18 +29,24 @@ def test_poisson_is_exact_counts():
     np.testing.assert_allclose((counts == 0).mean(), np.exp(-3), atol=0.01)
 
 
-def test_sigma_is_p_times_arc_mean():
+def test_sigma_is_p_times_annulus_mean():
+    """Builder 3.0.0: sigma = p x the noiseless mean over every pixel of theta_E +- 0.35"; the
+    2.0.0 reading (arc pixels above 10% of the annulus maximum) stays selectable, and is larger."""
     ex = lens_tfds.generate_example("single_p33", "train", 2)
     cfg = CONFIGS["single_p33"]
     clean = lens_tfds.render_noiseless(ex)
     lens = {k: float(v) for k, v in ex["lens"].items()}
-    arcs = noise.arc_pixels(cfg, lens, clean)
-    assert arcs.sum() > 10
-    np.testing.assert_allclose(ex["noise"]["sigma"], 0.33 * clean[arcs].mean(), rtol=1e-5)
-    # the arc pixels sit in the annulus and are the bright ones
     r = np.hypot(*np.meshgrid((np.arange(79) - 39) * 5 / 79 - lens["center_x"],
                               (np.arange(79) - 39) * 5 / 79 - lens["center_y"]))
-    assert np.all(np.abs(r[arcs] - 1.0) <= 0.35 + 1e-9)
+    annulus = np.abs(r - 1.0) <= 0.35
+    assert cfg.sigma_region == "annulus" and annulus.sum() > 300
+    np.testing.assert_allclose(ex["noise"]["sigma"], 0.33 * clean[annulus].mean(), rtol=1e-5)
+    np.testing.assert_allclose(noise.gaussian_sigma(cfg, lens, clean), 0.33 * clean[annulus].mean(), rtol=1e-12)
+    old = dataclasses.replace(cfg, sigma_region="arc_pixels")
+    arcs = noise.arc_pixels(old, lens, clean)
+    assert 10 < arcs.sum() < annulus.sum() and np.all(annulus[arcs])  # the bright part of the annulus
+    np.testing.assert_allclose(noise.gaussian_sigma(old, lens, clean), 0.33 * clean[arcs].mean(), rtol=1e-12)
+    assert noise.gaussian_sigma(old, lens, clean) > 1.5 * noise.gaussian_sigma(cfg, lens, clean)
 
 
 def test_observed_image_residual_matches_stored_noise():

@@ -103,7 +103,10 @@ def test_compiled_deflection_matches_lenstronomy_lensmodel():
         np.testing.assert_allclose(ay, ly, rtol=0, atol=1e-12)
 
 
-def test_sersic_matches_lenstronomy_lightmodel():
+@pytest.mark.parametrize("major_axis", [False, True])
+def test_sersic_matches_lenstronomy_lightmodel(major_axis):
+    """Both radius conventions: the product average (lenstronomy's default) and the semi-major
+    axis (`sersic_major_axis=True`, the paper's and builder 3.0.0's)."""
     from lenstronomy.LightModel.light_model import LightModel
     rng = np.random.default_rng(2)
     for k in (1, 4):
@@ -114,8 +117,13 @@ def test_sersic_matches_lenstronomy_lightmodel():
         bx[:3], by[:3] = src["center_x"][0], src["center_y"][0]  # the smoothed centre
         bx[3] = 2e3 * src["R_sersic"][0]  # beyond lenstronomy's 1000 R_sersic cut
         kwargs = [{key: src[key][i] for key in src} for i in range(k)]
-        ref = LightModel(["SERSIC_ELLIPSE"] * k).surface_brightness(bx, by, kwargs)
-        np.testing.assert_allclose(render.surface_brightness(bx, by, src), ref, rtol=1e-12, atol=0)
+        model = LightModel(["SERSIC_ELLIPSE"] * k, profile_kwargs_list=[{"sersic_major_axis": major_axis}] * k)
+        ref = model.surface_brightness(bx, by, kwargs)
+        np.testing.assert_allclose(render.surface_brightness(bx, by, src, major_axis), ref, rtol=1e-12, atol=0)
+    # the two conventions differ: along the major axis the profile is 1/sqrt(q) tighter
+    other = render.surface_brightness(bx, by, src, not major_axis)
+    lit = ref > 0
+    assert np.median(np.abs(other[lit] / ref[lit] - 1)) > 0.05
 
 
 def test_nfw_angles_match_lenscosmo_one_by_one():
@@ -126,6 +134,41 @@ def test_nfw_angles_match_lenscosmo_one_by_one():
         lc = cosmology.lens_cosmo(zl, zs)
         for m, r, a in zip(masses, rs, alpha):
             np.testing.assert_allclose((r, a), lc.nfw_physical2angle(m, c), rtol=1e-13)
+
+
+def test_nfw_angles_2019_against_today_by_the_measured_ratios():
+    """The paper's conversion (lenstronomy before 2020-12-12) gives, at z_l = 0.2 with Planck15,
+    Rs 0.892 and alpha_Rs 1.122 times today's nfw_physical2angle, for every mass (simulation.md)."""
+    lc = cosmology.lens_cosmo(0.2, 0.6)
+    for m in (1e8, 3.7e9, 1e11):
+        rs, alpha = cosmology.nfw_angles_2019(np.array([m]), 15.0, 0.2, 0.6)
+        rs_now, alpha_now = lc.nfw_physical2angle(m, 15.0)
+        np.testing.assert_allclose(rs[0] / rs_now, 0.892, atol=5e-4)
+        np.testing.assert_allclose(alpha[0] / alpha_now, 1.122, atol=5e-4)
+    np.testing.assert_array_equal(cosmology.nfw_angles_of("2019", [2e9], 15.0, 0.2, 0.6),
+                                  cosmology.nfw_angles_2019([2e9], 15.0, 0.2, 0.6))
+    with pytest.raises(ValueError, match="unknown NFW convention"):
+        cosmology.nfw_angles_of("2018", [2e9], 15.0, 0.2, 0.6)
+
+
+def test_nfw_angles_2019_enclose_200_rho_crit0_comoving():
+    """Through lenstronomy's own NFW profile: the 3-d mass inside r200 = c Rs is M, and its mean
+    density there is 200 x the z = 0 critical density in comoving units, 200 rho_c0 h^2 (1 + z)^3
+    physical, as the 2019 formulas define it (not today's 200 rho_crit(z_l))."""
+    from astropy.cosmology import Planck15
+    from lenstronomy.LensModel.Profiles.nfw import NFW
+    zl, zs, c = 0.2, 0.6, 15.0
+    lc = cosmology.lens_cosmo(zl, zs)
+    arcsec = np.pi / 180 / 3600
+    for m in (1e8, 1e10):
+        rs, alpha = cosmology.nfw_angles_2019(np.array([m]), c, zl, zs)
+        r200 = c * rs[0]  # arcsec
+        m3d = NFW().mass_3d_lens(r200, rs[0], alpha[0]) * lc.sigma_crit_angle  # M_sun
+        np.testing.assert_allclose(m3d, m, rtol=1e-10)
+        r200_mpc = r200 * arcsec * lc.dd
+        h = Planck15.H0.value / 100
+        np.testing.assert_allclose(m / (4 / 3 * np.pi * r200_mpc**3),
+                                   200 * cosmology.RHO_CRIT0_2019 * h**2 * (1 + zl) ** 3, rtol=1e-10)
 
 
 def test_host_mass_matches_numerical_sis_mass():
@@ -144,15 +187,15 @@ def test_host_mass_matches_numerical_sis_mass():
 @pytest.mark.slow
 def test_fast_renderer_matches_converged_lenstronomy(name, index):
     """render_noiseless against lenstronomy at supersampling 8 with the PSF on the fine grid:
-    the spec allows 0.25 of the 1%-noise sigma (RMS) on average; we ask each of these for 0.15
-    (measured: 0.02 to 0.11 here, 0.05 on average over 40 examples per population)."""
+    the spec allows 0.25 of the 1%-noise sigma (RMS, builder 3.0.0's annulus sigma) on average;
+    we ask it of each of these (the dataset card, "Numerics", gives the measured errors)."""
     ex = lens_tfds.generate_example(name, "train", index)
     fast = lens_tfds.render_noiseless(ex)
     ref = lens_tfds.render_reference(ex)
     assert np.isfinite(fast).all()
     sigma = float(ex["noise"]["sigma"]) / float(ex["noise"]["p"]) * 0.01
     rms = np.sqrt(np.mean((fast - ref) ** 2))
-    assert rms <= 0.15 * sigma, (rms / sigma)
+    assert rms <= 0.25 * sigma, (rms / sigma)
     # and the difference is a real check: the plain path at supersampling 2 is far worse
     coarse = lens_tfds.render_reference(ex, supersampling_factor=2, supersampling_convolution=False)
     assert np.sqrt(np.mean((coarse - ref) ** 2)) > 5 * rms

@@ -44,7 +44,7 @@ def check_split_sizes(sizes: dict[str, int], max_examples: int | None, written: 
 class Builder(tfds.core.GeneratorBasedBuilder):
     """Simulated strong-lens images, macro-only (label 0) and with subhalos (label 1)."""
 
-    VERSION = tfds.core.Version("2.0.0")
+    VERSION = tfds.core.Version("3.0.0")
     # One or two lines per version; the dataset card's "Versions" gives each in full.
     RELEASE_NOTES = {
         "1.0.0": "First release: the 12 variants of Diaz Rivero & Dvorkin (2019).",
@@ -60,11 +60,14 @@ class Builder(tfds.core.GeneratorBasedBuilder):
                  "every 5 pixels. Macro models, sources and subhalo catalogs differ from 1.4.0's.",
         "2.0.0": "Source clumps at amp 1 per pixel, the paper's unit (250 times brighter); the extra "
                  "config nsub_p01_dim keeps 1.5.0's brightness.",
+        "3.0.0": "sigma = p x the mean over the whole annulus theta_E +- 0.35\"; subhalo masses and source "
+                 "radii in lenstronomy's 2019 conventions; the light-subhalo field on nodes every 2 pixels.",
     }
     BUILDER_CONFIGS = [
         SubstructureConfig(name=v.name, variant=v, description=(
-            f"population={v.population}, p={v.p:g}, correlation length={v.correlation_length:g} arcsec, "
-            f"source amp {v.source_amp:g} per {v.source_amp_unit}"))
+            f"population={v.population}, p={v.p:g} (sigma over the {v.sigma_region}), correlation length="
+            f"{v.correlation_length:g} arcsec, source amp {v.source_amp:g} per {v.source_amp_unit}, NFW "
+            f"{v.nfw_convention}, R_sersic {'semi-major' if v.sersic_major_axis else 'product-average'}"))
         for v in config_lib.CONFIGS.values()
     ]
 
