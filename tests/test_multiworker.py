@@ -83,6 +83,26 @@ def test_one_worker_gives_fits_model(tiny_data_dir, tmp_path):
 
 
 @pytest.mark.slow
+def test_one_worker_with_a_cut_trains_fits_model_on_the_kept_images(tiny_data_dir, tmp_path):
+    """--min_train_m_high: the custom loop reads the same kept images, weighted alike, as fit."""
+    import tensorflow_datasets as tfds
+
+    extra = ("--epochs", "2", "--fine_tune_epochs", "0", "--min_train_m_high", "1e9")
+    finish([start(fit_cmd(tiny_data_dir, tmp_path / "fit", *extra))])
+    finish([start(fit_cmd(tiny_data_dir, tmp_path / "loop", *extra), multiworker.local_cluster(1)[0])])
+    train = list(tfds.as_numpy(tfds.load(f"substructure/{TINY_CONFIG}", data_dir=tiny_data_dir, split="train")))
+    kept = [e["label"] for e in train if e["label"] == 0 or e["m_high"] >= 1e9]
+    n_c = np.bincount(kept, minlength=2)
+    fit_run, loop_run = (json.loads((tmp_path / k / "run.json").read_text()) for k in ("fit", "loop"))
+    assert loop_run["class_weights"] == fit_run["class_weights"] == {
+        str(c): len(kept) / n_c[c] for c in (0, 1)}
+    assert loop_run["steps_per_epoch"] == -(-len(kept) // 4)  # a partial last batch, as fit has
+    assert loop_run["args"]["min_train_m_high"] == 1e9
+    for a, b in zip(weights(tmp_path / "fit"), weights(tmp_path / "loop")):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
+
+
+@pytest.mark.slow
 def test_two_workers_train_one_model_and_resume_after_kill_9(tiny_data_dir, tmp_path):
     out = tmp_path / "run"
     cmd = fit_cmd(tiny_data_dir, out, "--epochs", "30", "--fine_tune_epochs", "0")

@@ -4,6 +4,7 @@ The tests marked slow start worker pools (the first one imports the simulator in
 tens of seconds on a busy machine); the others need no workers.
 """
 import gc
+import itertools
 import multiprocessing
 import os
 import signal
@@ -20,6 +21,7 @@ from training.data import DataError, weights_from_counts
 
 CONFIG = "nsub_p01"
 N, B = 8, 4  # examples per epoch, batch size: two batches an epoch
+CUT = 3e9  # M_sun, inside the upper m_high half: the seed's m_high decides, not its half alone
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
@@ -60,6 +62,52 @@ def test_bad_arguments(kwargs):
 
 def test_default_workers_leave_a_core():
     assert stream.default_workers() == max(1, os.cpu_count() - 1)
+
+
+# ----------------------------------------------------------------------------- --min_train_m_high
+
+def test_without_a_cut_the_order_is_the_seed_range():
+    s = stream.STREAM_OFFSET
+    assert list(itertools.islice(stream.stream_order(CONFIG, 0), 20)) == list(range(s, s + 20))
+    assert list(itertools.islice(stream.stream_order(CONFIG, 7), 9)) == list(range(s + 7, s + 16))
+    assert stream.epoch_seeds(CONFIG, 3, N) == list(stream.stream_seeds(3, N))
+
+
+def test_m_high_from_seed_is_what_the_example_stores():
+    import lens_tfds
+    from lens_tfds.example import m_high_from_seed
+
+    config = lens_tfds.get_config(CONFIG)
+    for seed in (stream.STREAM_OFFSET, stream.STREAM_OFFSET + 1, stream.STREAM_OFFSET + 3, 5, 1_000_000_007):
+        made = lens_tfds.generate_from_seed(config, seed)["m_high"]
+        assert m_high_from_seed(config, seed) == made  # exactly: the same float32
+        assert (made == 0) == (seed % 2 == 0)
+
+
+def test_a_cut_skips_the_light_substructure_seeds_and_keeps_batches_balanced():
+    import lens_tfds
+    from lens_tfds.example import m_high_from_seed
+
+    config = lens_tfds.get_config(CONFIG)
+    s, n = stream.STREAM_OFFSET, 64
+    seeds = stream.epoch_seeds(CONFIG, 0, 2 * n, CUT)
+    assert stream.epoch_seeds(CONFIG, 0, 2 * n, CUT) == seeds  # a pure function of (config, cut, epoch)
+    # A run resumed at epoch 1 trains on what epoch 1 of the uninterrupted run was.
+    assert stream.epoch_seeds(CONFIG, 0, n, CUT) + stream.epoch_seeds(CONFIG, 1, n, CUT) == seeds
+    assert seeds[0::2] == list(range(s, s + 2 * n, 2))  # every macro-only seed, in its place
+    kept = seeds[1::2]
+    assert kept == sorted(kept) and all(seed % 2 == 1 for seed in kept)
+    skipped = sorted(set(range(s + 1, kept[-1], 2)) - set(kept))
+    assert len(skipped) > len(kept)  # half of them are in the lower half, below 1e9
+    assert all(m_high_from_seed(config, seed) >= CUT for seed in kept)
+    assert all(m_high_from_seed(config, seed) < CUT for seed in skipped)
+    assert any((seed // 2) % 2 == 1 for seed in skipped)  # skipped on m_high, not on the half
+    for seed in (kept[0], skipped[0], skipped[-1]):  # the examples themselves agree
+        assert (lens_tfds.generate_from_seed(config, seed)["m_high"] >= CUT) == (seed in kept)
+    for b in range(0, 2 * n, B):  # B/2 of each class in every batch: the weights stay {0: 2, 1: 2}
+        assert sorted(seed % 2 for seed in seeds[b:b + B]) == [0, 0, 1, 1]
+    with pytest.raises(DataError, match="leaves no substructure example of nsub_p01 to stream"):
+        stream.stream_dataset(CONFIG, 0, N, B, workers=1, min_m_high=1e11)
 
 
 # ----------------------------------------------------------------------------- with workers
@@ -157,12 +205,32 @@ def test_augmented_deterministic_and_resumable(expected):
 
 
 @pytest.mark.slow
+def test_a_cut_stream_yields_the_kept_seeds_examples_and_resumes_exactly():
+    import lens_tfds
+
+    config = lens_tfds.get_config(CONFIG)
+    seeds = stream.epoch_seeds(CONFIG, 0, 2 * N, CUT)[:3 * B]
+    made = {seed: lens_tfds.generate_from_seed(config, seed) for seed in seeds}
+    run, _ = take(3, min_m_high=CUT, augmentation="none")
+    for b, (images, labels) in enumerate(run):  # batch b: seeds b * B ... in a per-batch order
+        order = [next(s for s in seeds[b * B:(b + 1) * B] if np.array_equal(image, made[s]["image"]))
+                 for image in images]
+        assert sorted(order) == sorted(seeds[b * B:(b + 1) * B])
+        assert labels.tolist() == [s % 2 for s in order]
+        assert all(made[s]["m_high"] >= CUT for s in order if s % 2)
+    resumed, _ = take(1, start_epoch=1, min_m_high=CUT, augmentation="none", workers=1)
+    np.testing.assert_array_equal(resumed[0][0], run[2][0])  # epoch 1's first batch
+    np.testing.assert_array_equal(resumed[0][1], run[2][1])
+    gc.collect()
+
+
+@pytest.mark.slow
 def test_a_seed_lost_with_its_worker_is_made_again(expected, monkeypatch, capfd):
     """A Pool replaces a dead worker but not its task: the stream must make that seed again."""
     import multiprocessing.pool
 
     monkeypatch.setattr(stream, "STALL_S", 1.0)
-    examples = stream._examples(CONFIG, stream.STREAM_OFFSET, 1)
+    examples = stream._examples(CONFIG, itertools.count(stream.STREAM_OFFSET), 1)
     got = [next(examples)]
     frame = examples.gi_frame.f_locals
     lost, _ = frame["pending"][0]
@@ -201,9 +269,9 @@ def test_process_exits_with_a_live_stream():
 
 
 KILLED_PARENT = f"""
-import multiprocessing, time
+import itertools, multiprocessing, time
 from training import stream
-examples = stream._examples({CONFIG!r}, stream.STREAM_OFFSET, 2)
+examples = stream._examples({CONFIG!r}, itertools.count(stream.STREAM_OFFSET), 2)
 next(examples)
 while not all(r.ready() for _, r in examples.gi_frame.f_locals["pending"]):  # then the workers idle
     time.sleep(0.1)

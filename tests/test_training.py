@@ -405,3 +405,154 @@ def test_stream_refuses_train_examples_and_partial_batches(data_dir, tmp_path, c
     err = run_main_expecting_error(fit_argv(data_dir, tmp_path / "b", "--stream", "--examples_per_epoch", "10"),
                                    capsys)
     assert "must be a multiple of the global batch 4" in err
+
+
+# ------------------------------------------------------------------ --min_train_m_high
+
+CUT = 1e9  # M_sun: between the two m_high halves, so the tiny split holds substructure on both sides
+
+
+def raw_truth(data_dir, split):
+    """(labels, m_high in M_sun, centre pixels) of a split straight from tfds, in file order."""
+    exs = list(tfds.as_numpy(tfds.load(f"substructure/{CONFIG}", data_dir=data_dir, split=split)))
+    return (np.array([e["label"] for e in exs]), np.array([e["m_high"] for e in exs]),
+            np.array([e["image"][39, 39, 0] for e in exs]))
+
+
+def test_cut_pipeline_trains_on_every_macro_only_and_no_light_substructure_image(data_dir):
+    labels, m_high, centres = raw_truth(data_dir, "train")
+    kept = (labels == 0) | (m_high >= CUT)
+    assert 0 < np.sum(~kept) < np.sum(labels)  # the cut drops some substructure images, not all
+    want = sorted(centres[kept].tolist())
+    for cache in (True, False):
+        ds = data.get_dataset(CONFIG, data_dir, "train", batch_size=3, training=True, seed=5,
+                              cache=cache, augmentation="d4", min_m_high=CUT)
+        assert ds.cardinality().numpy() == math.ceil(kept.sum() / 3)
+        for _ in range(2):  # each epoch: exactly the kept examples, each once, with their labels
+            batches = list(ds.as_numpy_iterator())
+            images = np.concatenate([b[0] for b in batches])
+            got = images[:, 39, 39, 0]  # the centre pixel survives the 8 symmetries
+            assert sorted(got.tolist()) == want
+            index = [int(np.flatnonzero(centres == c)[0]) for c in got]
+            np.testing.assert_array_equal(np.concatenate([b[1] for b in batches]), labels[index])
+            assert np.all(m_high[index][labels[index] == 1] >= CUT)
+            assert np.sum(labels[index] == 0) == np.sum(labels == 0)
+    # The cut applies to the first --train_examples: the first 6 in file order, then the cut.
+    first = data.get_dataset(CONFIG, data_dir, "train[:6]", 16, True, min_m_high=CUT)
+    [(images, _)] = list(first.as_numpy_iterator())
+    assert sorted(images[:, 39, 39, 0].tolist()) == sorted(centres[:6][kept[:6]].tolist())
+    # Validation as fit builds it takes no cut: every image, as stored.
+    val_images, _ = raw_split(data_dir, "validation")
+    val = data.get_dataset(CONFIG, data_dir, "validation", 5, False)
+    np.testing.assert_array_equal(np.concatenate([b[0] for b in val.as_numpy_iterator()]), val_images)
+
+
+def test_cut_class_weights_are_n_over_n_c_of_what_is_kept(data_dir):
+    labels, m_high, _ = raw_truth(data_dir, "train")
+    kept = labels[(labels == 0) | (m_high >= CUT)]
+    n_c = np.bincount(kept, minlength=2)
+    assert n_c[0] == np.sum(labels == 0) and 0 < n_c[1] < np.sum(labels == 1)
+    expected = {0: len(kept) / n_c[0], 1: len(kept) / n_c[1]}
+    assert data.class_weights(CONFIG, data_dir, "train", CUT) == pytest.approx(expected)
+    np.testing.assert_array_equal(data.label_counts(CONFIG, data_dir, "train", CUT), n_c)
+    assert expected[1] > expected[0]  # fewer substructure images left: each weighs more
+    with pytest.raises(data.DataError, match="leaves no substructure example"):
+        data.class_weights(CONFIG, data_dir, "train", float(m_high.max()) * 1.01)
+
+
+def test_cut_shares_of_two_input_pipelines_cover_the_kept_examples_once(data_dir):
+    """What the multi-worker loop reads: each pipeline's share of the kept examples, and its size."""
+    from training import multiworker
+
+    labels, m_high, centres = raw_truth(data_dir, "train")
+    kept = (labels == 0) | (m_high >= CUT)
+    sizes = data.shard_sizes(CONFIG, data_dir, "train", 2, CUT)
+    assert sum(sizes) == kept.sum() and max(sizes) - min(sizes) <= 1
+    shares = []
+    for i in range(2):
+        context = tf.distribute.InputContext(num_input_pipelines=2, input_pipeline_id=i)
+        ds = data.get_dataset(CONFIG, data_dir, "train", 2, True, seed=1, input_context=context,
+                              min_m_high=CUT)
+        shares.append(np.concatenate([b[0] for b in ds.as_numpy_iterator()])[:, 39, 39, 0])
+        assert len(shares[-1]) == sizes[i]
+    assert sorted(np.concatenate(shares).tolist()) == sorted(centres[kept].tolist())
+    args = fit.make_parser().parse_args(fit_argv(data_dir, "unused", "--min_train_m_high", str(CUT)))
+    assert multiworker.steps_per_epoch(args, 2, "train", 4) == min(sizes) * 2 // 4
+    assert multiworker.steps_per_epoch(args, 1, "train", 4) == math.ceil(kept.sum() / 4)
+
+
+def test_fit_with_a_cut_weights_classes_after_it_and_validates_on_the_whole_split(data_dir, tmp_path, capsys):
+    out = tmp_path / "run"
+    argv = fit_argv(data_dir, out, "--epochs", "1", "--fine_tune_epochs", "0", "--min_train_m_high", "1e9")
+    assert fit.main(argv) == 0
+    labels, m_high, _ = raw_truth(data_dir, "train")
+    n_c = np.bincount(labels[(labels == 0) | (m_high >= CUT)], minlength=2)
+    weights = {0: float(n_c.sum() / n_c[0]), 1: float(n_c.sum() / n_c[1])}
+    assert f"class weights: {weights}" in capsys.readouterr().out
+    run = json.loads((out / "run.json").read_text())
+    assert run["args"]["min_train_m_high"] == CUT
+    assert run["class_weights"] == {str(k): v for k, v in weights.items()}
+    # The logged validation is the saved model's on all 16 validation images.
+    import models  # noqa: F401  registers the custom layers
+    model = keras.models.load_model(out / "model.keras")
+    val = data.get_dataset(CONFIG, data_dir, "validation", 4, False, cache=False)
+    loss, accuracy = model.evaluate(val, verbose=0)
+    row = read_rows(out / "metrics.csv")[0]
+    assert float(row["val_loss"]) == pytest.approx(loss, rel=1e-5)
+    assert float(row["val_accuracy"]) * N_EXAMPLES == pytest.approx(round(accuracy * N_EXAMPLES), abs=1e-4)
+
+
+def test_a_run_without_a_cut_records_null(tmp_path):
+    out = tmp_path / "run"
+    args = fit.make_parser().parse_args(fit_argv("unused", out))
+    fit.prepare_run_folder(args)
+    assert '"min_train_m_high": null' in (out / "run.json").read_text()
+
+
+def test_resume_with_another_cut_is_refused(data_dir, tmp_path, capsys):
+    out = tmp_path / "run"
+    out.mkdir()
+    args = fit.make_parser().parse_args(fit_argv(data_dir, out, "--min_train_m_high", "1e9"))
+    (out / "run.json").write_text(json.dumps({"status": "running", "args": vars(args)}))
+    err = run_main_expecting_error(fit_argv(data_dir, out, "--min_train_m_high", "5e8"), capsys)
+    assert "holds a different run (min_train_m_high=1000000000.0 (now 500000000.0))" in err
+    err = run_main_expecting_error(fit_argv(data_dir, out), capsys)
+    assert "min_train_m_high=1000000000.0 (now None)" in err
+    # A run recorded before the option existed had the paper's mix.
+    old = {k: v for k, v in vars(args).items() if k != "min_train_m_high"}
+    (out / "run.json").write_text(json.dumps({"status": "running", "args": old}))
+    err = run_main_expecting_error(fit_argv(data_dir, out, "--min_train_m_high", "1e9"), capsys)
+    assert "min_train_m_high=None (now 1000000000.0)" in err
+
+
+@pytest.mark.parametrize("value, message", [
+    ("-5", "must be positive, got -5.0"), ("0", "must be positive, got 0.0"),
+    ("heavy", "'heavy' is not a number"), ("inf", "must be finite, got inf")])
+def test_bad_cuts_are_usage_errors(tmp_path, capsys, value, message):
+    err = run_main_expecting_error(fit_argv("unused", tmp_path / "run", f"--min_train_m_high={value}"), capsys)
+    assert err.splitlines()[-1] == f"lens-fit: error: argument --min_train_m_high: {message}"
+    assert not (tmp_path / "run").exists()
+
+
+def test_a_cut_above_every_substructure_image_is_refused_before_a_run_folder(data_dir, tmp_path, capsys):
+    err = run_main_expecting_error(fit_argv(data_dir, tmp_path / "run", "--min_train_m_high", "2e11"), capsys)
+    assert err.strip() == ("lens-fit: error: --min_train_m_high 2e+11 leaves no substructure example in "
+                           f"{CONFIG} train (its largest m_high is below it)")
+    err = run_main_expecting_error(fit_argv(data_dir, tmp_path / "stream", "--stream", "--min_train_m_high",
+                                            "2e11"), capsys)
+    assert "leaves no substructure example of single_p01 to stream" in err
+    assert not (tmp_path / "run").exists() and not (tmp_path / "stream").exists()
+
+
+def test_fit_streams_with_a_cut(data_dir, tmp_path):
+    out = tmp_path / "run"
+    argv = fit_argv(data_dir, out, "--stream", "--examples_per_epoch", "4", "--stream_workers", "1",
+                    "--epochs", "1", "--fine_tune_epochs", "0", "--min_train_m_high", "3e9")
+    cmd, kwargs = lens_fit(argv)
+    result = subprocess.run(cmd, **kwargs, timeout=600)
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert ("streaming 4 simulated examples an epoch from seed 3000000000; substructure seeds with "
+            "m_high < 3e+09 M_sun skipped") in result.stdout
+    run = json.loads((out / "run.json").read_text())
+    assert run["status"] == "finished" and run["args"]["min_train_m_high"] == 3e9
+    assert run["class_weights"] == {"0": 2.0, "1": 2.0}  # every streamed batch is half of each class

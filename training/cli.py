@@ -6,6 +6,7 @@ argument, a folder that holds something else). Every failure is one line on stde
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 
 EXIT_FAILED_INPUT = 1
@@ -36,13 +37,15 @@ def non_negative_int(text: str) -> int:
 
 
 def positive_float(text: str) -> float:
-    """argparse type: a float > 0."""
+    """argparse type: a finite float > 0."""
     try:
         value = float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
     if not value > 0:
         raise argparse.ArgumentTypeError(f"must be positive, got {value}")
+    if math.isinf(value):
+        raise argparse.ArgumentTypeError(f"must be finite, got {value}")
     return value
 
 

@@ -16,9 +16,15 @@ edge, so they stay noisy sky like the rest of the image. Rotation is about the c
 
 Reproducibility: the transforms come from stateless random ops seeded per batch from
 `tf.data.Dataset.random(seed)`, so a seed fixes them whatever the parallelism.
+
+The cut (`lens-fit --min_train_m_high M`, `min_m_high` here): substructure examples whose stored
+m_high is below M are left out (`kept_by_cut`), and the class counts that weight the loss count
+what is left (`label_counts`).
 """
 from __future__ import annotations
 
+import functools
+import logging
 import math
 import os
 
@@ -34,6 +40,17 @@ PIPELINE_SEED_STRIDE = 1_000_003  # seed offset between the input pipelines of a
 
 class DataError(ValueError):
     """A dataset that cannot be used: unknown config, missing data_dir, never built."""
+
+
+class _NoDtypeDeprecation(logging.Filter):
+    """Drops the note "`FeatureConnector.dtype` is deprecated" that TFDS 4.9's own
+    PartialDecoding logs (it reads `.dtype` itself): there is nothing for a user to change."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return "dtype` is deprecated" not in record.getMessage()
+
+
+logging.getLogger("absl").addFilter(_NoDtypeDeprecation())
 
 
 def built_configs(data_dir: str) -> list[str]:
@@ -90,10 +107,22 @@ def split_size(config_name: str, data_dir: str, split: str) -> int:
     return check_built(config_name, data_dir).info.splits[split].num_examples
 
 
+def kept_by_cut(label, m_high, min_m_high: float):
+    """Returns True (elementwise, numpy or tf alike) for the examples trained on under the cut
+    `min_m_high` (M_sun): every macro-only one (label 0) and the substructure ones whose m_high
+    (M_sun) is at least min_m_high. Compared in float32, the precision m_high is stored in."""
+    return (label == 0) | (m_high >= np.float32(min_m_high))
+
+
 def load_split(config_name: str, data_dir: str, split: str, shuffle_files: bool = False,
-               seed: int = 0, input_context=None, target: str = "label") -> tf.data.Dataset:
+               seed: int = 0, input_context=None, target: str = "label",
+               min_m_high: float | None = None) -> tf.data.Dataset:
     """Returns unbatched (image float32 (79,79,1), label int64) pairs of one split, in file order
     unless shuffle_files.
+
+    min_m_high (M_sun): leave out the substructure examples whose stored m_high is below it
+    (`kept_by_cut`); the dataset's cardinality is then the count of those kept (`shard_sizes`),
+    asserted, so a count that disagrees with the filter fails rather than mis-weights.
 
     target="pixel": the second element is instead the pixel row * 79 + col of the most massive
     subhalo (x_high, y_high) for substructure images and -1 for macro-only ones (`get_dataset`
@@ -104,19 +133,32 @@ def load_split(config_name: str, data_dir: str, split: str, shuffle_files: bool 
     every num_input_pipelines-th example (`shard_sizes` counts either).
     """
     check_built(config_name, data_dir)
+    if target not in ("label", "pixel"):
+        raise DataError(f"target {target!r} is not one of label, pixel")
     by_files = input_context is not None and _by_files(config_name, data_dir, split, input_context)
     # as_supervised decodes faster here than PartialDecoding of the two features.
+    supervised = target == "label" and min_m_high is None
+    features = ["image", "label"] + ["m_high"] * (min_m_high is not None) + ["x_high", "y_high"] * (target == "pixel")
     ds = tfds.load(
         f"{DATASET}/{config_name}", data_dir=data_dir, split=split, shuffle_files=shuffle_files,
-        as_supervised=target == "label", read_config=tfds.ReadConfig(
+        as_supervised=supervised,
+        decoders=None if supervised else tfds.decode.PartialDecoding({k: True for k in features}),
+        read_config=tfds.ReadConfig(
             shuffle_seed=seed, try_autocache=False, input_context=input_context if by_files else None))
+    if min_m_high is not None:
+        ds = ds.filter(lambda e: kept_by_cut(e["label"], e["m_high"], min_m_high))
     if target == "pixel":
         ds = ds.map(lambda e: (e["image"], subhalo_pixel(e["label"], e["x_high"], e["y_high"])),
                     num_parallel_calls=tf.data.AUTOTUNE)
-    elif target != "label":
-        raise DataError(f"target {target!r} is not one of label, pixel")
+    elif not supervised:
+        ds = ds.map(lambda e: (e["image"], e["label"]), num_parallel_calls=tf.data.AUTOTUNE)
     if input_context is not None and not by_files:
         ds = ds.shard(input_context.num_input_pipelines, input_context.input_pipeline_id)
+    if min_m_high is not None:
+        pipelines, index = (1, 0) if input_context is None else (
+            input_context.num_input_pipelines, input_context.input_pipeline_id)
+        kept = shard_sizes(config_name, data_dir, split, pipelines, min_m_high)[index]
+        ds = ds.apply(tf.data.experimental.assert_cardinality(kept))
     return ds
 
 
@@ -130,14 +172,47 @@ def _by_files(config_name, data_dir, split, input_context) -> bool:
     return len(_file_takes(config_name, data_dir, split)) >= input_context.num_input_pipelines
 
 
-def shard_sizes(config_name: str, data_dir: str, split: str, num_pipelines: int) -> list[int]:
+def shard_sizes(config_name: str, data_dir: str, split: str, num_pipelines: int,
+                min_m_high: float | None = None) -> list[int]:
     """Returns the number of examples that each of `num_pipelines` input pipelines reads of
-    `split` (`load_split` with an input_context)."""
+    `split` (`load_split` with an input_context), counting only those kept by the cut
+    min_m_high (M_sun) if given.
+
+    Without a cut the file instructions say it; with one, the pipelines' label and m_high
+    features are read (`_labels_and_m_high`, nothing else decoded).
+    """
     takes = _file_takes(config_name, data_dir, split)
-    if len(takes) >= num_pipelines:
+    by_files = num_pipelines > 1 and len(takes) >= num_pipelines
+    if min_m_high is None and by_files:
         return [sum(takes[i::num_pipelines]) for i in range(num_pipelines)]
-    total = sum(takes)
+    if min_m_high is None:
+        total = sum(takes)
+    elif by_files:  # each pipeline's own files, as load_split reads them
+        return [int(kept_by_cut(*_labels_and_m_high(config_name, data_dir, split, num_pipelines, i),
+                                min_m_high).sum()) for i in range(num_pipelines)]
+    else:  # every num_pipelines-th kept example
+        total = int(kept_by_cut(*_labels_and_m_high(config_name, data_dir, split), min_m_high).sum())
     return [len(range(i, total, num_pipelines)) for i in range(num_pipelines)]
+
+
+@functools.lru_cache(maxsize=32)  # the class weights, the shares and the cardinality read the same
+def _labels_and_m_high(config_name: str, data_dir: str | None, split: str, num_pipelines: int = 1,
+                       pipeline: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Returns (label (N,) int64, m_high (N,) float32 in M_sun) of the examples of `split` that
+    input pipeline `pipeline` of `num_pipelines` reads by files (all of them for one), decoding
+    no other feature. Read-only arrays: they are cached."""
+    context = None if num_pipelines == 1 else tf.distribute.InputContext(num_pipelines, pipeline)
+    ds = tfds.load(f"{DATASET}/{config_name}", data_dir=data_dir, split=split,
+                   decoders=tfds.decode.PartialDecoding({"label": True, "m_high": True}),
+                   read_config=tfds.ReadConfig(try_autocache=False, input_context=context))
+    labels, m_high = [np.zeros(0, np.int64)], [np.zeros(0, np.float32)]
+    for batch in ds.batch(8192).as_numpy_iterator():
+        labels.append(batch["label"])
+        m_high.append(batch["m_high"])
+    out = np.concatenate(labels), np.concatenate(m_high)
+    for a in out:
+        a.setflags(write=False)
+    return out
 
 
 NUM_PIXELS = 79
@@ -277,7 +352,8 @@ def augment(images, seed, augmentation: str) -> tf.Tensor:
 def get_dataset(config_name: str, data_dir: str, split: str, batch_size: int, training: bool,
                 seed: int = 0, cache: bool = True,
                 augmentation: str = DEFAULT_AUGMENTATION, input_context=None,
-                num_batches: int | None = None, target: str = "label") -> tf.data.Dataset:
+                num_batches: int | None = None, target: str = "label",
+                min_m_high: float | None = None) -> tf.data.Dataset:
     """Returns a batched, prefetched tf.data.Dataset of (image (B,79,79,1) float32, label (B,) int64).
 
     training=True: examples shuffled anew each epoch and every image transformed by
@@ -294,6 +370,8 @@ def get_dataset(config_name: str, data_dir: str, split: str, batch_size: int, tr
     worker of a cluster takes the same number of steps.
     target="cell" (training only): labels are the cells of `models.where_cnn`, moved with each
     transformed image (`augment_with_cells`); the images and transforms are those of "label".
+    min_m_high (M_sun): the cut of `load_split`, applied before the cache and the shuffle (the
+    training run's `--min_train_m_high`; None keeps the config's mix).
     """
     if batch_size <= 0:
         raise DataError(f"batch_size must be positive, got {batch_size}")
@@ -304,7 +382,8 @@ def get_dataset(config_name: str, data_dir: str, split: str, batch_size: int, tr
     if target not in ("label", "cell") or (target == "cell" and not training):
         raise DataError(f"target {target!r} is not label, or cell for a training dataset")
     ds = load_split(config_name, data_dir, split, shuffle_files=training, seed=seed,
-                    input_context=input_context, target="pixel" if target == "cell" else "label")
+                    input_context=input_context, target="pixel" if target == "cell" else "label",
+                    min_m_high=min_m_high)
     if cache:
         ds = ds.cache()
     if not training:
@@ -312,6 +391,7 @@ def get_dataset(config_name: str, data_dir: str, split: str, batch_size: int, tr
     # Cached elements are shared, not copied, by the shuffle buffer: shuffle the whole share.
     if cache:
         pipelines = input_context.num_input_pipelines if input_context is not None else 1
+        # Uncut share sizes: with a cut, a buffer above the share is the same whole-share shuffle.
         buffer = max(shard_sizes(config_name, data_dir, split, pipelines))
     else:
         buffer = SHUFFLE_BUFFER
@@ -336,13 +416,15 @@ def get_dataset(config_name: str, data_dir: str, split: str, batch_size: int, tr
     return ds.prefetch(tf.data.AUTOTUNE)
 
 
-def label_counts(config_name: str, data_dir: str, split: str = "train") -> np.ndarray:
-    """Returns the number of examples of each class (NUM_CLASSES,) in a split."""
-    ds = load_split(config_name, data_dir, split).map(lambda image, label: label).batch(8192)
-    counts = np.zeros(NUM_CLASSES, np.int64)
-    for labels in ds.as_numpy_iterator():
-        counts += np.bincount(labels, minlength=NUM_CLASSES)[:NUM_CLASSES]
-    return counts
+def label_counts(config_name: str, data_dir: str, split: str = "train",
+                 min_m_high: float | None = None) -> np.ndarray:
+    """Returns the number of examples of each class (NUM_CLASSES,) in a split, of those kept by the
+    cut min_m_high (M_sun) if given. Reads the stored label and m_high features only."""
+    check_built(config_name, data_dir)
+    labels, m_high = _labels_and_m_high(config_name, data_dir, split)
+    if min_m_high is not None:
+        labels = labels[kept_by_cut(labels, m_high, min_m_high)]
+    return np.bincount(labels, minlength=NUM_CLASSES)[:NUM_CLASSES].astype(np.int64)
 
 
 def weights_from_counts(counts) -> dict[int, float]:
@@ -357,6 +439,15 @@ def weights_from_counts(counts) -> dict[int, float]:
     return {c: float(total / n) for c, n in enumerate(counts)}
 
 
-def class_weights(config_name: str, data_dir: str, split: str = "train") -> dict[int, float]:
-    """Returns w_c = N / N_c from the label counts of `split` (the training split by default)."""
-    return weights_from_counts(label_counts(config_name, data_dir, split))
+def class_weights(config_name: str, data_dir: str, split: str = "train",
+                  min_m_high: float | None = None) -> dict[int, float]:
+    """Returns w_c = N / N_c from the label counts of `split` (the training split by default),
+    counting what is trained on: only the examples kept by the cut min_m_high (M_sun) if given.
+
+    Raises DataError when a class has no examples, naming the cut if it emptied one.
+    """
+    counts = label_counts(config_name, data_dir, split, min_m_high)
+    if min_m_high is not None and counts[1] == 0:
+        raise DataError(f"--min_train_m_high {min_m_high:g} leaves no substructure example in "
+                        f"{config_name} {split} (its largest m_high is below it)")
+    return weights_from_counts(counts)

@@ -4,6 +4,9 @@ Schedule (Diaz Rivero & Dvorkin 2019): Adam at 1e-3 for `--epochs` (100) epochs,
 `--fine_tune_epochs` (30) more at 1e-4, stopped early when validation accuracy has not improved
 for `--patience` epochs; negative log-likelihood of the softmax output, class weights
 w_c = N / N_c, batch 64 per replica. The best model by validation accuracy is `OUT/model.keras`.
+`--min_train_m_high M` leaves the substructure images with m_high < M out of the training data
+only (stored or streamed); the class weights count what is left, and validation (so the best
+epoch and the fine-tuning stop) keeps the config's mix.
 
 Devices: `tf.distribute.MirroredStrategy` over all GPUs when there are any; `--cpu_replicas N`
 splits the CPU into N logical devices so the same multi-replica path runs without a GPU. With
@@ -35,7 +38,7 @@ BACKUP_DIR = "backup"
 # cpu_replicas may change between attempts (moved data, another machine).
 RUN_KEYS = ("config", "model", "epochs", "fine_tune_epochs", "patience", "batch_size", "seed",
             "learning_rate", "fine_tune_learning_rate", "augment", "train_examples", "stream",
-            "examples_per_epoch")
+            "examples_per_epoch", "min_train_m_high")
 
 
 def make_parser() -> argparse.ArgumentParser:
@@ -62,7 +65,13 @@ def make_parser() -> argparse.ArgumentParser:
                    help="training augmentation: d4 (the 8 exact symmetries of the pixel grid, default), "
                         "rotate (uniform angle, interpolated), d4_rotate (reflection and uniform angle), none")
     p.add_argument("--train_examples", type=positive_int, default=None,
-                   help="train on the first N examples of the training split (default: all)")
+                   help="train on the first N examples of the training split (default: all), "
+                        "before --min_train_m_high")
+    p.add_argument("--min_train_m_high", type=positive_float, default=None, metavar="M",
+                   help="leave the substructure images with m_high < M (M_sun, e.g. 1e9) out of "
+                        "training, stored or --stream; class weights count what is left; "
+                        "validation, test and model selection keep the config's mix "
+                        "(default: the paper's mix)")
     p.add_argument("--stream", action="store_true",
                    help="train on examples simulated on the fly (seeds disjoint from the stored "
                         "splits; training.stream), validating on the stored validation split")
@@ -219,10 +228,14 @@ def check_inputs(args: argparse.Namespace) -> None:
 
 
 def check_stream_args(args: argparse.Namespace, replicas: int) -> None:
-    """Raises UsageError for --stream with --train_examples, or an epoch that is not whole batches."""
+    """Raises UsageError for --stream with --train_examples, or an epoch that is not whole batches,
+    and DataError for a --min_train_m_high that no streamed example passes."""
     if not args.stream:
         return
     import models
+    from training import stream
+
+    stream.check_min_m_high(args.config, args.min_train_m_high)
 
     if models.target(args.model) != "label":
         raise UsageError(f"--model {args.model} learns from stored subhalo positions; it does not take --stream")
@@ -234,8 +247,19 @@ def check_stream_args(args: argparse.Namespace, replicas: int) -> None:
 
 
 def train_split(args: argparse.Namespace) -> str:
-    """Returns the TFDS split that trains the run: "train", or its first --train_examples."""
+    """Returns the TFDS split that trains the run: "train", or its first --train_examples (the
+    cut --min_train_m_high then applies to it)."""
     return f"train[:{args.train_examples}]" if args.train_examples else "train"
+
+
+def training_class_weights(args: argparse.Namespace) -> dict[int, float]:
+    """Returns the class weights w_c = N / N_c of what the run trains on: the stream's, or the
+    counts of the training split kept by --min_train_m_high. Raises DataError if a class has none."""
+    from training import data, stream
+
+    if args.stream:
+        return stream.stream_class_weights()
+    return data.class_weights(args.config, args.data_dir, train_split(args), args.min_train_m_high)
 
 
 def sample_images(args: argparse.Namespace) -> dict:
@@ -250,7 +274,7 @@ def sample_images(args: argparse.Namespace) -> dict:
     k = args.num_log_images
     pick = lambda split, training: next(iter(data.get_dataset(  # noqa: E731
         args.config, args.data_dir, split, k, training, args.seed, cache=False,
-        augmentation=args.augment)))[0].numpy()
+        augmentation=args.augment, min_m_high=args.min_train_m_high if training else None)))[0].numpy()
     return {"train_rotated": pick(train_split(args), True), "validation": pick("validation", False)}
 
 
@@ -290,6 +314,7 @@ def train(args: argparse.Namespace, extra_callbacks=()) -> dict:
 
     check_inputs(args)
     check_stream_args(args, replicas)
+    weights = training_class_weights(args)  # before the run folder: a cut that empties a class stops here
     state, resume_epoch = prepare_run_folder(args, "fit")
     if state.get("status") == "finished":
         print(f"{args.out}: this run has already finished; best model in {MODEL_FILE}")
@@ -307,21 +332,24 @@ def train(args: argparse.Namespace, extra_callbacks=()) -> dict:
     if args.stream:
         from training import stream
 
-        weights = stream.stream_class_weights()
         # Keras keeps one iterator across epochs when steps_per_epoch is set: epoch e trains on
-        # exactly stream.stream_seeds(e, N), also after a resume at epoch e.
+        # exactly stream.epoch_seeds(e, N, cut), also after a resume at epoch e.
         steps = args.examples_per_epoch // global_batch
         train_ds = stream.stream_dataset(args.config, resume_epoch, args.examples_per_epoch,
-                                         global_batch, args.stream_workers, args.seed, args.augment)
+                                         global_batch, args.stream_workers, args.seed, args.augment,
+                                         args.min_train_m_high)
         state["stream"] = {"first_seed": stream.stream_seeds(0, args.examples_per_epoch)[0],
                            "examples_per_epoch": args.examples_per_epoch}
-        print(f"streaming {args.examples_per_epoch} simulated examples an epoch from seed "
-              f"{state['stream']['first_seed'] + resume_epoch * args.examples_per_epoch}", flush=True)
+        first = next(stream.stream_order(args.config, resume_epoch * args.examples_per_epoch,
+                                         args.min_train_m_high))
+        cut = (f"; substructure seeds with m_high < {args.min_train_m_high:g} M_sun skipped"
+               if args.min_train_m_high is not None else "")
+        print(f"streaming {args.examples_per_epoch} simulated examples an epoch from seed {first}{cut}",
+              flush=True)
     else:
-        weights = data.class_weights(args.config, args.data_dir, train_split(args))
         train_ds = data.get_dataset(args.config, args.data_dir, train_split(args), global_batch,
                                     True, args.seed, cache=cache, augmentation=args.augment,
-                                    target=models.target(args.model))
+                                    target=models.target(args.model), min_m_high=args.min_train_m_high)
     print(f"global batch: {global_batch}; class weights: {weights}", flush=True)
     val_ds = data.get_dataset(args.config, args.data_dir, "validation", global_batch, False,
                               cache=cache)

@@ -22,7 +22,7 @@ import tempfile
 
 from training.fit import (BACKUP_DIR, METRICS_FILE, MODEL_FILE, UsageError, check_inputs,
                           compile_model, finish_run, make_callbacks, prepare_run_folder,
-                          sample_images, train_split)
+                          sample_images, train_split, training_class_weights)
 
 
 def cluster_from_env() -> dict | None:
@@ -84,7 +84,6 @@ def train(args, config: dict, extra_callbacks=()) -> dict:
     print(f"workers: {workers}, replicas: {replicas}", flush=True)
 
     import keras
-    from training import data
     from training.callbacks import read_metrics
 
     check_inputs(args)
@@ -96,6 +95,8 @@ def train(args, config: dict, extra_callbacks=()) -> dict:
 
     if models.target(args.model) != "label":
         raise UsageError(f"--model {args.model} trains on one machine; the TF_CONFIG loop takes binary labels")
+    split = train_split(args)
+    weights = training_class_weights(args)  # of what is trained on: the split kept by the cut
     state = {"status": "running"}
     if chief:
         state, _ = prepare_run_folder(args, "multiworker")
@@ -105,8 +106,6 @@ def train(args, config: dict, extra_callbacks=()) -> dict:
 
     keras.utils.set_random_seed(args.seed)
     global_batch = args.batch_size * replicas
-    split = train_split(args)
-    weights = data.class_weights(args.config, args.data_dir, split)
     print(f"global batch: {global_batch}; class weights: {weights}", flush=True)
     steps = steps_per_epoch(args, workers, split, global_batch)
     train_ds, val_ds = distributed_datasets(args, strategy, workers, split, global_batch, steps)
@@ -158,10 +157,11 @@ def train(args, config: dict, extra_callbacks=()) -> dict:
 
 def steps_per_epoch(args, workers: int, split: str, global_batch: int) -> int:
     """Returns the training steps of an epoch: one pass on one worker (the last batch partial,
-    as `fit` does); on several, the full global batches that the smallest share fills."""
+    as `fit` does); on several, the full global batches that the smallest share fills. The
+    shares count only the examples kept by --min_train_m_high."""
     from training import data
 
-    sizes = data.shard_sizes(args.config, args.data_dir, split, workers)
+    sizes = data.shard_sizes(args.config, args.data_dir, split, workers, args.min_train_m_high)
     if workers == 1:
         return math.ceil(sizes[0] / global_batch)
     steps = min(sizes) * workers // global_batch
@@ -183,7 +183,8 @@ def distributed_datasets(args, strategy, workers: int, split: str, global_batch:
         replicas_here = context.num_replicas_in_sync // context.num_input_pipelines
         return data.get_dataset(args.config, args.data_dir, split, batch, True, args.seed,
                                 cache=cache, augmentation=args.augment, input_context=context,
-                                num_batches=steps * replicas_here if several else None)
+                                num_batches=steps * replicas_here if several else None,
+                                min_m_high=args.min_train_m_high)
 
     def validation(context):
         batch = context.get_per_replica_batch_size(global_batch)

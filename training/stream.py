@@ -6,6 +6,15 @@ SPLIT_OFFSETS[split] + index with index < 1e9, all below 3e9 = STREAM_OFFSET, so
 repeats a stored example. STREAM_OFFSET is a multiple of 4: seed % 2 is the class and
 (seed // 2) % 2 the m_high half, as in the stored splits.
 
+The cut (`lens-fit --min_train_m_high M`): position p = e * N + i of the stream holds the seed
+STREAM_OFFSET + p when p is even (macro-only, all kept), and when p is odd the (p // 2)-th of the
+substructure seeds STREAM_OFFSET + 1, + 3, ... whose m_high is at least M
+(`stream_order`). m_high comes from the seed alone (`lens_tfds.example.m_high_from_seed`, the draw
+that makes the example), so which seeds are used is a pure function of (config, M, p): a resumed
+run walks the seeds before its epoch (tens of microseconds each) and trains on the same ones.
+Every batch still holds B/2 of each class, so the class weights stay {0: 2, 1: 2}. Without a cut
+position p holds STREAM_OFFSET + p, as above.
+
 Order. Batch b of the stream (counted from epoch 0) holds the seeds STREAM_OFFSET + b * B + [0, B),
 in an order permuted per batch, and is augmented like `training.data.get_dataset`'s training
 batches; the permutation and the transforms are drawn statelessly from (seed, b). So a batch
@@ -30,6 +39,7 @@ import os
 import sys
 import threading
 import time
+from collections.abc import Iterable, Iterator
 
 STREAM_OFFSET = 3_000_000_000  # first stream seed: a multiple of 4, above every stored split's seeds
 IN_FLIGHT_PER_WORKER = 4  # seeds submitted to the pool ahead of the one tf.data waits for, per worker
@@ -52,10 +62,55 @@ def stream_seeds(epoch: int, examples_per_epoch: int) -> range:
 
 def stream_class_weights() -> dict[int, float]:
     """Returns the class weights w_c = N / N_c of the stream: half of any even run of consecutive
-    seeds is each class, so {0: 2.0, 1: 2.0}."""
+    positions is each class, with or without a cut (`stream_order`), so {0: 2.0, 1: 2.0}."""
     from training.data import NUM_CLASSES, weights_from_counts
 
     return weights_from_counts([1] * NUM_CLASSES)
+
+
+def check_min_m_high(config_name: str, min_m_high: float | None) -> None:
+    """Raises DataError for a cut that is not a positive number, or that no substructure example of
+    the config passes (at or above the top of its m_high range, M_sun): the stream would never
+    find one."""
+    from training.data import DataError
+
+    if min_m_high is None:
+        return
+    import lens_tfds
+
+    if not min_m_high > 0:
+        raise DataError(f"--min_train_m_high must be a positive mass in M_sun, got {min_m_high}")
+    top = lens_tfds.get_config(config_name).m_range[1]
+    if min_m_high >= top:
+        raise DataError(f"--min_train_m_high {min_m_high:g} leaves no substructure example of "
+                        f"{config_name} to stream (its m_high lies below {top:g} M_sun)")
+
+
+def stream_order(config_name: str, start: int, min_m_high: float | None = None) -> Iterator[int]:
+    """Yields the seeds of the stream from position `start` on (epoch e of N examples starts at
+    e * N), forever, in the order trained: STREAM_OFFSET + p at position p without a cut; with
+    the cut min_m_high (M_sun), the module docstring's seeds (substructure seeds whose m_high is
+    below it are skipped). A start past position 0 first walks the start // 2 substructure seeds
+    before it."""
+    substructure = itertools.count(STREAM_OFFSET + 1, 2)
+    if min_m_high is not None:
+        import lens_tfds
+        from lens_tfds.example import m_high_from_seed
+        from training.data import kept_by_cut
+
+        config = lens_tfds.get_config(config_name)
+        substructure = (s for s in substructure if kept_by_cut(1, m_high_from_seed(config, s), min_m_high))
+    substructure = itertools.islice(substructure, start // 2, None)  # lazy: walked at the first odd p
+    for position in itertools.count(start):
+        yield STREAM_OFFSET + position if position % 2 == 0 else next(substructure)
+
+
+def epoch_seeds(config_name: str, epoch: int, examples_per_epoch: int,
+                min_m_high: float | None = None) -> list[int]:
+    """Returns the seeds of training epoch `epoch` (from 0) of a stream of N examples per epoch, in
+    order, under the cut min_m_high (M_sun; None: `stream_seeds(epoch, N)`)."""
+    return list(itertools.islice(stream_order(config_name, epoch * examples_per_epoch, min_m_high),
+                                 examples_per_epoch))
 
 
 _WORKER = {}
@@ -78,9 +133,9 @@ def _make(seed: int):
     return example["image"], example["label"]
 
 
-def _examples(config_name: str, first_seed: int, workers: int):
-    """Yields (image, label) for the seeds first_seed, first_seed + 1, ... in order, forever, made
-    by a pool of `workers` processes with at most IN_FLIGHT_PER_WORKER * workers seeds queued.
+def _examples(config_name: str, seeds: Iterable[int], workers: int):
+    """Yields (image, label) for `seeds` (`stream_order`) in order, made by a pool of `workers`
+    processes with at most IN_FLIGHT_PER_WORKER * workers seeds queued.
 
     Closing the generator (tf.data does when its iterator is deleted) terminates the pool. At exit,
     a generator waiting for a result returns first: a tf.data thread left inside Python would
@@ -100,7 +155,7 @@ def _examples(config_name: str, first_seed: int, workers: int):
     atexit.register(on_exit)
     try:
         pending = collections.deque()
-        for seed in itertools.count(first_seed):
+        for seed in seeds:
             if exiting.is_set():
                 return
             pending.append((seed, pool.apply_async(_make, (seed,))))
@@ -129,11 +184,13 @@ def _examples(config_name: str, first_seed: int, workers: int):
 
 
 def stream_dataset(config_name: str, start_epoch: int, examples_per_epoch: int, batch_size: int,
-                   workers: int | None = None, seed: int = 0, augmentation: str = "d4"):
+                   workers: int | None = None, seed: int = 0, augmentation: str = "d4",
+                   min_m_high: float | None = None):
     """Returns an infinite tf.data.Dataset of (image (B,79,79,1) float32 in counts/s, label (B,)
     int64) batches, B = batch_size (the global batch), as `training.data.get_dataset(...,
     training=True)` gives them, of the examples `lens_tfds.generate_from_seed(config, s)` for s in
-    stream_seeds(start_epoch, N), then the next epochs' seeds (module docstring: order, resume).
+    epoch_seeds(start_epoch, N, min_m_high), then the next epochs' seeds (module docstring: order,
+    resume, the cut min_m_high in M_sun).
 
     examples_per_epoch N must be a multiple of batch_size, so that Keras `fit` with
     steps_per_epoch = N // batch_size trains epoch e on exactly stream_seeds(e, N). workers: the
@@ -162,9 +219,10 @@ def stream_dataset(config_name: str, start_epoch: int, examples_per_epoch: int, 
         n = lens_tfds.get_config(config_name).num_pixels
     except ValueError as err:  # an unknown config
         raise DataError(str(err)) from None
-    first_seed = stream_seeds(start_epoch, examples_per_epoch)[0]
+    check_min_m_high(config_name, min_m_high)
+    start = start_epoch * examples_per_epoch
     ds = tf.data.Dataset.from_generator(
-        lambda: _examples(config_name, first_seed, workers),
+        lambda: _examples(config_name, stream_order(config_name, start, min_m_high), workers),
         output_signature=(tf.TensorSpec((n, n, 1), tf.float32), tf.TensorSpec((), tf.int64)))
     ds = ds.batch(batch_size, drop_remainder=True)
     ds = ds.enumerate(start=start_epoch * (examples_per_epoch // batch_size))
