@@ -139,6 +139,8 @@ def test_lens_evaluate_writes_metrics_schema_plots_and_calibration(data_dir, tmp
 
     written = json.loads((out / "metrics.json").read_text())
     assert written["config"] == CONFIG and written["split"] == "test"
+    from lens_tfds.substructure.substructure_dataset_builder import Builder
+    assert written["data_version"] == str(Builder.VERSION)  # the evaluated data's builder
     assert written["threshold"] == 0.5
     for key in ("accuracy", "n", "ci"):
         assert key in written["macro_only"]

@@ -32,6 +32,13 @@ def test_list_shows_every_shipped_network_with_its_test_metrics():
     assert float(fields[5]) == pytest.approx(metrics["accuracy"], abs=5e-4)
     assert float(fields[6]) == pytest.approx(metrics["roc_auc"], abs=5e-4)
     assert default.endswith("(default)")
+    # The last two columns: the builder versions of the data trained on and evaluated on, as the
+    # network's run.json and metrics.json say them ("-" where they do not).
+    assert result.stdout.splitlines()[0].split()[-4:] == ["trained", "on", "evaluated", "on"]
+    for name, line in zip(names, lines):
+        said = [json.loads((runs.shipped_dir(name) / f).read_text()).get("data_version") or "-"
+                for f in ("run.json", "metrics.json")]
+        assert line.split()[8:10] == said, line
 
 
 def test_network_by_name_and_out_folder_or_csv(tmp_path):

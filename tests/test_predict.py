@@ -291,3 +291,28 @@ def test_lens_predict_warns_of_a_bright_centre_and_still_classifies(run_dir, tmp
     assert [line.split("\t")[0] for line in out.strip().splitlines()] == files
     warned = [line for line in err.splitlines() if "bright centre" in line]
     assert len(warned) == 1 and warned[0].startswith(f"lens-predict: {files[1]}: warning: the image")
+
+
+def test_list_shows_the_data_versions_that_the_files_say_and_dash_where_they_do_not(tmp_path, monkeypatch, capsys):
+    def fake(name, run=None, metrics=None):
+        folder = tmp_path / "shipped" / name
+        folder.mkdir(parents=True)
+        (folder / "model.keras").write_bytes(b"")  # listed by its presence; never loaded here
+        (folder / "run.json").write_text(json.dumps({"args": {"config": name, "model": "paper_cnn"}, **(run or {})}))
+        (folder / "metrics.json").write_text(json.dumps({"split": "test", "n": 10, "accuracy": 0.5, "roc_auc": 0.6,
+                                                         "macro_only": {"accuracy": 0.7}, **(metrics or {})}))
+
+    fake("nsub_p01", {"data_version": "2.0.0"}, {"data_version": "3.1.0"})
+    fake("single_p01")
+    fake("fsub_p01", metrics={"data_version": "3.0.0"})
+    monkeypatch.setattr(runs, "shipped_dir", lambda config=runs.DEFAULT_SHIPPED: tmp_path / "shipped" / config)
+    predict.print_networks()
+    header, *lines = capsys.readouterr().out.splitlines()
+    assert header.split() == ["network", "config", "model", "split", "n", "accuracy", "AUC", "macro-only",
+                              "trained", "on", "evaluated", "on"]
+    assert [line.split() for line in lines] == [
+        ["fsub_p01", "fsub_p01", "paper_cnn", "test", "10", "0.500", "0.600", "0.700", "-", "3.0.0"],
+        ["nsub_p01", "nsub_p01", "paper_cnn", "test", "10", "0.500", "0.600", "0.700", "2.0.0", "3.1.0", "(default)"],
+        ["single_p01", "single_p01", "paper_cnn", "test", "10", "0.500", "0.600", "0.700", "-", "-"]]
+    # Right-aligned under their headers, as the other columns are.
+    assert all(len(line.removesuffix("  (default)")) == len(header) for line in lines)

@@ -419,6 +419,12 @@ def raw_truth(data_dir, split):
             np.array([e["image"][39, 39, 0] for e in exs]))
 
 
+def builder_version():
+    from lens_tfds.substructure.substructure_dataset_builder import Builder
+
+    return str(Builder.VERSION)
+
+
 def test_cut_pipeline_trains_on_every_macro_only_and_no_light_substructure_image(data_dir):
     labels, m_high, centres = raw_truth(data_dir, "train")
     kept = (labels == 0) | (m_high >= CUT)
@@ -492,6 +498,7 @@ def test_fit_with_a_cut_weights_classes_after_it_and_validates_on_the_whole_spli
     run = json.loads((out / "run.json").read_text())
     assert run["args"]["min_train_m_high"] == CUT
     assert run["class_weights"] == {str(k): v for k, v in weights.items()}
+    assert run["data_version"] == builder_version()
     # The logged validation is the saved model's on all 16 validation images.
     import models  # noqa: F401  registers the custom layers
     model = keras.models.load_model(out / "model.keras")
@@ -505,15 +512,17 @@ def test_fit_with_a_cut_weights_classes_after_it_and_validates_on_the_whole_spli
 def test_a_run_without_a_cut_records_null(tmp_path):
     out = tmp_path / "run"
     args = fit.make_parser().parse_args(fit_argv("unused", out))
-    fit.prepare_run_folder(args)
-    assert '"min_train_m_high": null' in (out / "run.json").read_text()
+    fit.prepare_run_folder(args, data_version="1.2.3")
+    text = (out / "run.json").read_text()
+    assert '"min_train_m_high": null' in text and json.loads(text)["data_version"] == "1.2.3"
 
 
-def test_resume_with_another_cut_is_refused(data_dir, tmp_path, capsys):
+def test_resume_with_another_cut_or_data_version_is_refused(data_dir, tmp_path, capsys):
     out = tmp_path / "run"
     out.mkdir()
     args = fit.make_parser().parse_args(fit_argv(data_dir, out, "--min_train_m_high", "1e9"))
-    (out / "run.json").write_text(json.dumps({"status": "running", "args": vars(args)}))
+    (out / "run.json").write_text(json.dumps({"status": "running", "args": vars(args),
+                                              "data_version": builder_version()}))
     err = run_main_expecting_error(fit_argv(data_dir, out, "--min_train_m_high", "5e8"), capsys)
     assert "holds a different run (min_train_m_high=1000000000.0 (now 500000000.0))" in err
     err = run_main_expecting_error(fit_argv(data_dir, out), capsys)
@@ -523,6 +532,10 @@ def test_resume_with_another_cut_is_refused(data_dir, tmp_path, capsys):
     (out / "run.json").write_text(json.dumps({"status": "running", "args": old}))
     err = run_main_expecting_error(fit_argv(data_dir, out, "--min_train_m_high", "1e9"), capsys)
     assert "min_train_m_high=None (now 1000000000.0)" in err
+    # Data of another builder version: the resumed epochs would train on other images.
+    (out / "run.json").write_text(json.dumps({"status": "running", "args": vars(args), "data_version": "0.0.1"}))
+    err = run_main_expecting_error(fit_argv(data_dir, out, "--min_train_m_high", "1e9"), capsys)
+    assert f"trained on builder 0.0.1 data, and the data is now {builder_version()}" in err
 
 
 @pytest.mark.parametrize("value, message", [
@@ -544,7 +557,7 @@ def test_a_cut_above_every_substructure_image_is_refused_before_a_run_folder(dat
     assert not (tmp_path / "run").exists() and not (tmp_path / "stream").exists()
 
 
-def test_fit_streams_with_a_cut(data_dir, tmp_path):
+def test_fit_streams_with_a_cut_and_records_the_simulators_version(data_dir, tmp_path):
     out = tmp_path / "run"
     argv = fit_argv(data_dir, out, "--stream", "--examples_per_epoch", "4", "--stream_workers", "1",
                     "--epochs", "1", "--fine_tune_epochs", "0", "--min_train_m_high", "3e9")
@@ -556,3 +569,4 @@ def test_fit_streams_with_a_cut(data_dir, tmp_path):
     run = json.loads((out / "run.json").read_text())
     assert run["status"] == "finished" and run["args"]["min_train_m_high"] == 3e9
     assert run["class_weights"] == {"0": 2.0, "1": 2.0}  # every streamed batch is half of each class
+    assert run["data_version"] == builder_version()

@@ -107,6 +107,12 @@ def split_size(config_name: str, data_dir: str, split: str) -> int:
     return check_built(config_name, data_dir).info.splits[split].num_examples
 
 
+def data_version(config_name: str, data_dir: str | None) -> str:
+    """Returns the builder version of the prepared config in data_dir that `load_split` reads,
+    e.g. "2.0.0" (from its dataset_info.json)."""
+    return str(check_built(config_name, data_dir).info.version)
+
+
 def kept_by_cut(label, m_high, min_m_high: float):
     """Returns True (elementwise, numpy or tf alike) for the examples trained on under the cut
     `min_m_high` (M_sun): every macro-only one (label 0) and the substructure ones whose m_high

@@ -11,7 +11,8 @@ metrics.json files on one figure, FIGURES/compare.png (a path ending in .png is 
 the paper's panels compare noise levels. The old spelling `--compare` still works, with a
 deprecation message, for one release.
 
-metrics.json: "config", "split", "model_dir", "trained_on", "threshold", "n", "accuracy",
+metrics.json: "config", "split", "data_version" (the builder version of the evaluated data, e.g.
+"2.0.0"), "model_dir", "trained_on", "threshold", "n", "accuracy",
 "roc_auc", "macro_only" {n, k, accuracy, ci}, "substructure_bins" [{m_low, m_high, n, k,
 accuracy, ci}], "substructure_outside_bins", "delta_chi2_bins" [{low, high, ...}] (the last
 "high" is the string "inf"), "calibration" (see calibration.calibration_report, plus
@@ -232,7 +233,9 @@ def evaluate_run(model_dir, config: str | None, data_dir, split: str, out=None,
     cal = ensure_temperature(run, model, trained_on or config, data_dir, batch_size,
                              refit_calibration)
     data = predict_split(model, config, data_dir, split, batch_size)
-    metrics = {"config": config, "split": split, "model_dir": str(run),
+    from training.data import data_version
+    metrics = {"config": config, "split": split, "data_version": data_version(config, data_dir),
+               "model_dir": str(run),
                "trained_on": trained_on, "decision": "substructure if p_substructure > threshold "
                "(raw softmax; temperature scaling does not move a 0.5 threshold)"}
     metrics.update(summarize(data["probs"][:, 1], data["label"], data["m_high"],

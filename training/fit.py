@@ -14,7 +14,8 @@ TF_CONFIG set, this process is one worker of a cluster, trained by the custom lo
 `training.multiworker` (Keras 3 `fit` does not run under `MultiWorkerMirroredStrategy`,
 keras-team/keras#20585).
 
-Run folder OUT: `run.json` (arguments and status), `metrics.csv` (one row per epoch, `epoch`
+Run folder OUT: `run.json` (arguments, status, and `data_version`: the builder version of the
+training data, the stored split's or, with --stream, the simulator's), `metrics.csv` (one row per epoch, `epoch`
 from 0), `model.keras` (best), `logs/` (TensorBoard), `backup/` (resume state). Running the same
 command again after an interruption (even kill -9) resumes after the last finished epoch.
 """
@@ -123,13 +124,15 @@ def run_record(args: argparse.Namespace) -> dict:
     return {k: v for k, v in vars(args).items()}
 
 
-def prepare_run_folder(args: argparse.Namespace, loop: str = "fit") -> tuple[dict, int]:
+def prepare_run_folder(args: argparse.Namespace, loop: str = "fit",
+                       data_version: str | None = None) -> tuple[dict, int]:
     """Creates or checks OUT for a run trained by `loop` ("fit" or "multiworker", whose resume
-    states differ); returns (run.json contents, epoch to resume at: Keras fit's backup epoch, 0
-    for "multiworker", which reads its own checkpoint).
+    states differ) on data of builder version `data_version` (recorded when given); returns
+    (run.json contents, epoch to resume at: Keras fit's backup epoch, 0 for "multiworker", which
+    reads its own checkpoint).
 
-    Raises UsageError if OUT holds a different run, files of a run without run.json, or a
-    backup of the other loop.
+    Raises UsageError if OUT holds a different run (other arguments, or data of another builder
+    version), files of a run without run.json, or a backup of the other loop.
     """
     out = args.out
     run_path = os.path.join(out, RUN_FILE)
@@ -144,6 +147,9 @@ def prepare_run_folder(args: argparse.Namespace, loop: str = "fit") -> tuple[dic
         if diff:
             shown = ", ".join(f"{k}={stored[k]!r} (now {record[k]!r})" for k in diff)
             raise UsageError(f"{out} holds a different run ({shown}); use another --out")
+        if data_version and old.get("data_version", data_version) != data_version:
+            raise UsageError(f"{out} holds a run trained on builder {old['data_version']} data, and "
+                             f"the data is now {data_version}; use another --out")
         started = old.get("loop", "fit")
         if started != loop and os.path.isdir(os.path.join(out, BACKUP_DIR)):
             how = "without TF_CONFIG" if started == "fit" else "with TF_CONFIG"
@@ -156,6 +162,8 @@ def prepare_run_folder(args: argparse.Namespace, loop: str = "fit") -> tuple[dic
         state = {"status": "running"}
     state["args"] = record
     state["loop"] = loop
+    if data_version:
+        state["data_version"] = data_version
     os.makedirs(out, exist_ok=True)
     with open(run_path, "w") as f:
         json.dump(state, f, indent=2)
@@ -262,6 +270,14 @@ def training_class_weights(args: argparse.Namespace) -> dict[int, float]:
     return data.class_weights(args.config, args.data_dir, train_split(args), args.min_train_m_high)
 
 
+def training_data_version(args: argparse.Namespace) -> str:
+    """Returns the builder version of the training data, e.g. "2.0.0": the simulator's with
+    --stream, else the stored config's in --data_dir."""
+    from training import data, stream
+
+    return stream.stream_data_version() if args.stream else data.data_version(args.config, args.data_dir)
+
+
 def sample_images(args: argparse.Namespace) -> dict:
     """Returns {"train_rotated", "validation"}: --num_log_images input images of each, as the
     network sees them; {} when none are asked for."""
@@ -315,7 +331,7 @@ def train(args: argparse.Namespace, extra_callbacks=()) -> dict:
     check_inputs(args)
     check_stream_args(args, replicas)
     weights = training_class_weights(args)  # before the run folder: a cut that empties a class stops here
-    state, resume_epoch = prepare_run_folder(args, "fit")
+    state, resume_epoch = prepare_run_folder(args, "fit", training_data_version(args))
     if state.get("status") == "finished":
         print(f"{args.out}: this run has already finished; best model in {MODEL_FILE}")
         return state

@@ -22,7 +22,7 @@ import tempfile
 
 from training.fit import (BACKUP_DIR, METRICS_FILE, MODEL_FILE, UsageError, check_inputs,
                           compile_model, finish_run, make_callbacks, prepare_run_folder,
-                          sample_images, train_split, training_class_weights)
+                          sample_images, train_split, training_class_weights, training_data_version)
 
 
 def cluster_from_env() -> dict | None:
@@ -99,7 +99,7 @@ def train(args, config: dict, extra_callbacks=()) -> dict:
     weights = training_class_weights(args)  # of what is trained on: the split kept by the cut
     state = {"status": "running"}
     if chief:
-        state, _ = prepare_run_folder(args, "multiworker")
+        state, _ = prepare_run_folder(args, "multiworker", training_data_version(args))
     if state.get("status") == "finished":
         print(f"{args.out}: this run has already finished; best model in {MODEL_FILE}")
         return state

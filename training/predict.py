@@ -250,7 +250,8 @@ def _parser() -> argparse.ArgumentParser:
                         help="a network shipped with the package (see --list); default: "
                              f"{runs.DEFAULT_SHIPPED}, the paper's network")
     parser.add_argument("--list", action="store_true",
-                        help="list the shipped networks with their test metrics, and exit")
+                        help="list the shipped networks with their test metrics and the builder "
+                             "versions of the data they were trained on and evaluated on, and exit")
     parser.add_argument("--out", default=None, metavar="DIR",
                         help=f"also write DIR/{PREDICTIONS_FILE} with columns file, index, "
                              "p_substructure (a path ending in .csv is that file)")
@@ -270,7 +271,9 @@ def predictions_path(out: str) -> Path:
 
 
 def print_networks() -> None:
-    """Prints one line per shipped network: name, config, model, and its test metrics."""
+    """Prints one line per shipped network: name, config, model, its test metrics, and the builder
+    versions of the data it was trained on and evaluated on ("-" where its run.json or
+    metrics.json does not say)."""
     def fmt(value):
         return "n/a" if value is None else f"{value:.3f}"
 
@@ -279,13 +282,14 @@ def print_networks() -> None:
         print("no networks are shipped with this package")
         return
     print(f"{'network':<16} {'config':<16} {'model':<12} {'split':<6} {'n':>6} {'accuracy':>8} "
-          f"{'AUC':>6} {'macro-only':>10}")
+          f"{'AUC':>6} {'macro-only':>10} {'trained on':>10} {'evaluated on':>12}")
     for name in names:
         s = runs.network_summary(name)
         default = "  (default)" if name == runs.DEFAULT_SHIPPED else ""
         print(f"{name:<16} {s['config'] or 'n/a':<16} {s['model'] or 'n/a':<12} "
               f"{s['split'] or 'n/a':<6} {s['n'] if s['n'] is not None else 'n/a':>6} "
-              f"{fmt(s['accuracy']):>8} {fmt(s['roc_auc']):>6} {fmt(s['macro_only']):>10}{default}")
+              f"{fmt(s['accuracy']):>8} {fmt(s['roc_auc']):>6} {fmt(s['macro_only']):>10} "
+              f"{s['trained_data_version'] or '-':>10} {s['evaluated_data_version'] or '-':>12}{default}")
 
 
 def main(argv=None) -> int:

@@ -66,20 +66,26 @@ def resolve_run(model_dir: str | None, network: str | None = None) -> tuple[Path
 
 def network_summary(name: str) -> dict:
     """Returns what `lens-predict --list` shows of shipped network `name`: {name, config, model,
-    epochs, split, n, accuracy, roc_auc, macro_only} (None where its metrics.json lacks them)."""
+    split, n, accuracy, roc_auc, macro_only, trained_data_version (run.json's data_version),
+    evaluated_data_version (metrics.json's)}; None where its files lack them."""
     run = shipped_dir(name)
-    try:
-        metrics = json.loads((run / "metrics.json").read_text())
-    except (OSError, ValueError):
-        metrics = {}
-    try:
-        args = json.loads((run / RUN_FILE).read_text()).get("args", {})
-    except (OSError, ValueError, AttributeError):
-        args = {}
+    metrics, record = _read_json(run / "metrics.json"), _read_json(run / RUN_FILE)
+    args = record.get("args") if isinstance(record.get("args"), dict) else {}
     return {"name": name, "config": run_config(run), "model": args.get("model"),
             "split": metrics.get("split"), "n": metrics.get("n"),
             "accuracy": metrics.get("accuracy"), "roc_auc": metrics.get("roc_auc"),
-            "macro_only": (metrics.get("macro_only") or {}).get("accuracy")}
+            "macro_only": (metrics.get("macro_only") or {}).get("accuracy"),
+            "trained_data_version": record.get("data_version"),
+            "evaluated_data_version": metrics.get("data_version")}
+
+
+def _read_json(path: Path) -> dict:
+    """Returns the JSON object in `path`, or {} when it is missing, unreadable or not an object."""
+    try:
+        value = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return {}
+    return value if isinstance(value, dict) else {}
 
 
 def run_config(run: Path) -> str | None:

@@ -68,6 +68,17 @@ def stream_class_weights() -> dict[int, float]:
     return weights_from_counts([1] * NUM_CLASSES)
 
 
+def stream_data_version() -> str:
+    """Returns the version of the `substructure` builder whose examples the stream simulates
+    (`lens_tfds.generate_from_seed` is what that builder writes), e.g. "2.0.0"."""
+    import tensorflow_datasets as tfds
+
+    import lens_tfds  # noqa: F401  registers the builder
+    from training.data import DATASET
+
+    return str(tfds.builder_cls(DATASET).VERSION)
+
+
 def check_min_m_high(config_name: str, min_m_high: float | None) -> None:
     """Raises DataError for a cut that is not a positive number, or that no substructure example of
     the config passes (at or above the top of its m_high range, M_sun): the stream would never
