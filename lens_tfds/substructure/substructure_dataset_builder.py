@@ -12,6 +12,7 @@ import numpy as np
 import tensorflow_datasets as tfds
 
 from lens_tfds import config as config_lib
+from lens_tfds import dask_runner
 from lens_tfds import example as example_lib
 from lens_tfds import local_runner
 
@@ -102,7 +103,8 @@ class Builder(tfds.core.GeneratorBasedBuilder):
         # `_generate_examples` returns: remember both so the two paths give the same examples.
         self._use_beam = bool(download_config.beam_options or download_config.beam_runner)
         self._max_examples = download_config.max_examples_per_split
-        with local_runner.size_flushed_data_plane() if self._use_beam else contextlib.nullcontext():
+        with local_runner.size_flushed_data_plane() if self._use_beam else contextlib.nullcontext(), \
+                dask_runner.every_branch_computed(download_config):  # a no-op off DaskRunner
             result = super()._download_and_prepare(dl_manager, download_config)
         # Before TFDS marks the build complete: a short split fails the build instead.
         check_split_sizes(self.builder_config.variant.split_sizes, self._max_examples,
