@@ -72,7 +72,7 @@ def make_parser() -> argparse.ArgumentParser:
                    help="leave the substructure images with m_high < M (M_sun, e.g. 1e9) out of "
                         "training, stored or --stream; class weights count what is left; "
                         "validation, test and model selection keep the config's mix "
-                        "(default: the paper's mix)")
+                        "(default: %(default)s, the paper's mix)")
     p.add_argument("--stream", action="store_true",
                    help="train on examples simulated on the fly (seeds disjoint from the stored "
                         "splits; training.stream), validating on the stored validation split")
