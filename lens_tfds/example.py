@@ -264,10 +264,12 @@ def render_noiseless(example: dict, config_name: str | None = None) -> np.ndarra
 def lens_light(example: dict, ratio: float, config_name: str | None = None) -> dict:
     """Kwargs of a de Vaucouleurs SERSIC_ELLIPSE (n = 4, R_sersic = theta_E, the lens's centre and
     ellipticity) for `render_reference(..., lens_light=)`: a deflector's own light, which the
-    datasets do not hold, whose surface brightness at theta_E is `ratio` x the example's mean
-    noiseless signal over its sigma region (its stored sigma / p). amp in counts/s/arcsec^2."""
+    datasets do not hold, whose surface brightness at theta_E is `ratio` x the example's mean arc
+    signal (the noiseless mean over `noise.arc_pixels`, whatever region sets its sigma). amp in
+    counts/s/arcsec^2."""
     lens = {k: float(np.asarray(example["lens"][k])) for k in ("theta_E", "e1", "e2", "center_x", "center_y")}
-    arc_mean = float(np.asarray(example["noise"]["sigma"])) / float(np.asarray(example["noise"]["p"]))
+    clean = render_noiseless(example, config_name)
+    arc_mean = float(clean[noise.arc_pixels(_geometry(config_name), lens, clean)].mean())
     return {"amp": ratio * arc_mean / _geometry(config_name).pixel_scale ** 2, "R_sersic": lens["theta_E"],
             "n_sersic": 4.0, "e1": lens["e1"], "e2": lens["e2"],
             "center_x": lens["center_x"], "center_y": lens["center_y"]}

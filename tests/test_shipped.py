@@ -46,9 +46,9 @@ def test_lens_predict_without_model_dir_uses_the_shipped_network(shipped, tmp_pa
     assert "using the shipped nsub_p01 network" in captured.err
     p = [float(line.split("\t")[2]) for line in captured.out.splitlines()]
     assert len(p) == 4 and all(0.0 <= v <= 1.0 for v in p)
-    # one known prediction of the shipped model.keras (sha256 1d706127...): test image 1, m_high
-    # 4.7e8 M_sun, raw softmax 0.66493 at T = 1.2275; a newly shipped network must update it
-    assert p[1] == pytest.approx(0.636058, abs=1e-4)
+    # one known prediction of the shipped model.keras (sha256 1d706127...) on builder 3.0.0's test
+    # image 1 (m_high 4.7e8 M_sun) at T = 1.2275; a newly shipped network or builder must update it
+    assert p[1] == pytest.approx(0.689825, abs=1e-4)
     # the same numbers as the network itself, through the stored temperature
     t = json.loads((shipped / "calibration.json").read_text())["temperature"]
     expected, _ = predict.predict_probabilities(runs.load_model(shipped), images[..., None], t)
@@ -56,17 +56,19 @@ def test_lens_predict_without_model_dir_uses_the_shipped_network(shipped, tmp_pa
 
 
 def test_lens_predict_names_the_images_a_shipped_network_is_blind_to(tmp_path, capsys):
-    # single_p33's network has 3 live units in dense1 (docs/RESULTS.md, "single at three noise
-    # levels"); of its test images 20 - 39, those at 22, 35, 38 and 39 turn all three off.
+    # single_p33's network has 3 live units in dense1 (docs/experiments/noise_levels.md, "single at
+    # three noise levels"); of builder 3.0.0's test images 20 - 39, those at 22, 27, 31, 35 and 38
+    # turn all three off, and the network gives each the softmax of its biases.
     images = np.stack([lens_tfds.generate_example("single_p33", "test", i)["image"] for i in range(20, 40)])
     np.save(tmp_path / "stack.npy", images)
     assert predict.main(["--network", "single_p33", "--no_calibration", str(tmp_path / "stack.npy")]) == 0
     out, err = capsys.readouterr()
     p = np.array([float(line.split("\t")[2]) for line in out.splitlines()])
     blind = [line for line in err.splitlines() if "blind" in line]
-    assert len(blind) == 1 and "image 2, 15, 18, 19 of 20" in blind[0] and "0.663471" in blind[0]
-    np.testing.assert_allclose(p[[2, 15, 18, 19]], 0.663471, atol=1e-6)
-    assert np.all(np.abs(np.delete(p, [2, 15, 18, 19]) - 0.663471) > 0.03)
+    blind_at = [2, 7, 11, 15, 18]
+    assert len(blind) == 1 and "image 2, 7, 11, 15, 18 of 20" in blind[0] and "0.663471" in blind[0]
+    np.testing.assert_allclose(p[blind_at], 0.663471, atol=1e-6)
+    assert np.all(np.abs(np.delete(p, blind_at) - 0.663471) > 1e-4)  # a live unit moves p, if only a little
 
 
 def test_lens_evaluate_without_model_dir_uses_the_shipped_network(shipped, tiny_data_dir, tmp_path, capsys):
