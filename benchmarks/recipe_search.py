@@ -49,6 +49,13 @@ def evaluate_args(name: str, args) -> list[str]:
             "--split", "validation", "--out", str(args.out / name / "eval")]
 
 
+def as_module(command: list[str]) -> list[str]:
+    """lens-fit / lens-evaluate as `python -m` of this interpreter: the same tools, from whatever
+    checkout is on sys.path (a search may run from a frozen copy of the code)."""
+    module = {"lens-fit": "training.fit", "lens-evaluate": "training.evaluate"}[command[0]]
+    return [sys.executable, "-m", module, *command[1:]]
+
+
 def epochs_in(run: Path) -> int:
     """Rows (finished epochs) in the run's metrics.csv; 0 before its first epoch."""
     try:
@@ -72,7 +79,7 @@ def fit_timed(name: str, args) -> None:
     ran, wall time with start-up and validation included (the same for every candidate)."""
     run = args.out / name / "run"
     before, start = epochs_in(run), time.monotonic()
-    if subprocess.run(fit_args(name, args)).returncode:
+    if subprocess.run(as_module(fit_args(name, args))).returncode:
         sys.exit(f"recipe_search: lens-fit failed for candidate {name}")
     epochs = epochs_in(run) - before
     if epochs:
@@ -136,7 +143,7 @@ def main(argv=None):
                 continue
             print(f"{name}: {CANDIDATES[name][1]}\n  " + " ".join(fit_args(name, args)), flush=True)
             fit_timed(name, args)
-            if subprocess.run(evaluate_args(name, args)).returncode:
+            if subprocess.run(as_module(evaluate_args(name, args))).returncode:
                 sys.exit(f"recipe_search: lens-evaluate failed for candidate {name}")
     print(table(args.out, args.candidates))
 
