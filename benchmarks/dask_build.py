@@ -119,7 +119,7 @@ class Cluster:
 
     def made(self) -> int:
         """Examples lens_tfds has made in the workers' processes."""
-        return sum(self.client.run(_made_here).values())
+        return sum(self.client.run(_made_here, on_error="ignore").values())
 
     def close(self) -> None:
         try:

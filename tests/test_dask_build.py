@@ -18,8 +18,6 @@ import lens_tfds  # noqa: F401  (registers the builder)
 import tensorflow_datasets as tfds
 from lens_tfds import dask_runner
 
-pytestmark = pytest.mark.slow  # starts a Dask cluster, builds datasets
-
 REPO = pathlib.Path(__file__).resolve().parents[1]
 CONFIG = "nsub_p01"
 SPLITS = ("train", "validation", "test")
@@ -54,8 +52,9 @@ class LocalCluster:
                                 start_new_session=True)
 
     def made(self) -> dict[int, int]:
-        """{process group of a live worker: examples its worker process has made so far}."""
-        return {os.getpgid(pid): n for pid, n in self.client.run(_made_here).values()}
+        """{process group of a live worker: examples its worker process has made so far}; a worker
+        that does not answer (just killed, still listed by the scheduler) is left out."""
+        return {os.getpgid(pid): n for pid, n in self.client.run(_made_here, on_error="ignore").values()}
 
     def kill(self, worker: subprocess.Popen) -> None:
         """SIGKILL to a worker's nanny and worker process, as when its machine goes down."""
@@ -156,6 +155,7 @@ def assert_not_loadable(data_dir):
         tfds.load(f"substructure/{CONFIG}", data_dir=str(data_dir), split="train", download=False)
 
 
+@pytest.mark.slow  # starts a Dask cluster
 def test_dask_build_gives_the_examples_of_a_build_without_beam(cluster, tmp_path):
     n = 8
     before = sum(cluster.made().values())
@@ -169,6 +169,7 @@ def test_dask_build_gives_the_examples_of_a_build_without_beam(cluster, tmp_path
     assert_identical(dask_build, plain)
 
 
+@pytest.mark.slow  # starts a Dask cluster
 def test_beams_dask_runner_runs_one_branch_and_ours_runs_all(cluster, tmp_path):
     """The reproduction in docs/BENCHMARKS.md: two independent branches, each touching files."""
 
@@ -186,6 +187,7 @@ def test_beams_dask_runner_runs_one_branch_and_ours_runs_all(cluster, tmp_path):
     assert run(dask_runner.QUALIFIED_NAME, tmp_path / "ours") == ["a-1", "a-2", "b-1", "b-2"]
 
 
+@pytest.mark.slow  # starts a Dask cluster
 def test_a_side_input_does_not_compute_its_source_again(cluster, tmp_path):
     def run(runner, folder):
         folder.mkdir()
@@ -240,6 +242,7 @@ def test_the_runner_is_swapped_only_for_dask_and_restored():
     assert isinstance(ours, DaskRunner) and type(ours).__module__ == "lens_tfds.dask_runner"
 
 
+@pytest.mark.slow  # starts a Dask cluster
 def test_a_worker_killed_mid_build_the_build_completes_with_the_same_examples(cluster, tmp_path):
     """What happens, measured: the scheduler runs the dead worker's tasks again on the other one,
     and makes again the partitions it held; the build completes and holds the examples of a build
