@@ -36,13 +36,14 @@ from pathlib import Path
 
 import paper_statements
 import ship
+from lens_tfds.substructure.substructure_dataset_builder import Builder
 from training import fit
 
 PAPER_CONFIGS = ["single_p01", "single_p10", "single_p33", "nsub_p01", "nsub_p10", "nsub_p33",
                  "fsub_p01", "fsub_p10", "fsub_p33", "single_p10_l005", "single_p10_l010",
                  "anywhere_p01"]
 CONFIGS = PAPER_CONFIGS + ["nsub_p01_dim"]
-VERSION = "2.0.0"  # the builder's; a build of another version is rebuilt
+VERSION = str(Builder.VERSION)  # a build, fit or evaluation of another builder version is not done
 TRAIN_EXAMPLES = 80_000
 SCHEDULE = (100, 30)  # lens-fit's default schedule, the paper's: 100 epochs + up to 30
 # Step times before any are measured in WORK: on the project's 2-core VM (2026-12-16) a full
@@ -63,6 +64,14 @@ FIGURES = {
        for p in ("01", "10", "33")},
     "brightness": (["nsub_p01", "nsub_p01_dim"], ["amp 1 per pixel", "amp 1 per arcsec^2"]),
 }
+
+
+def evaluated_on(metrics: Path) -> str | None:
+    """The builder version a metrics.json was measured on (`data_version`), None if it has none."""
+    try:
+        return json.loads(metrics.read_text()).get("data_version")
+    except (OSError, ValueError):
+        return None
 
 
 class Study:
@@ -111,18 +120,21 @@ class Study:
         return self._schedule_of(self._run_record(config))
 
     def fit_done(self, config: str) -> bool:
-        return self._run_record(config).get("status") == "finished" and not self.other_schedule(config)
+        record = self._run_record(config)
+        return (record.get("status") == "finished" and not self.other_schedule(config)
+                and record.get("data_version") == VERSION)
 
     def shipped_done(self, config: str) -> bool:
-        """True when --ship's DIR/<config> holds a network and test metrics of a finished fit of the
-        study's schedule, and WORK holds no other run of the config (a new run is finished and
-        shipped in its place): then nothing of the config is left, not even its build."""
+        """True when --ship's DIR/<config> holds a network and test metrics (measured on this
+        builder version's data) of a finished fit of the study's schedule, and WORK holds no other
+        run of the config (a new run is finished and shipped in its place): then nothing of the
+        config is left, not even its build."""
         if not self.shipped:
             return False
         shipped = self.shipped / config
         record = run_record(shipped)
         if not (record.get("status") == "finished" and record.get("args") is not None
-                and self._schedule_of(record) is None and (shipped / "metrics.json").is_file()):
+                and self._schedule_of(record) is None and evaluated_on(shipped / "metrics.json") == VERSION):
             return False
         try:
             return (self.run(config) / "run.json").read_bytes() == (shipped / "run.json").read_bytes()

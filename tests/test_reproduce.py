@@ -22,14 +22,15 @@ def fake_done(work: Path, config: str, train=80_000, epochs=3) -> None:
     run = work / "runs" / config
     run.mkdir(parents=True)
     args = {"epochs": reproduce.SCHEDULE[0], "fine_tune_epochs": reproduce.SCHEDULE[1]}
-    (run / "run.json").write_text(json.dumps({"status": "finished", "args": args}))
+    (run / "run.json").write_text(json.dumps({"status": "finished", "args": args, "data_version": reproduce.VERSION}))
     (run / "metrics.csv").write_text("epoch,loss\n" + "".join(f"{e},1.0\n" for e in range(epochs)))
     (run / "model.keras").write_bytes(b"model")
     metrics = work / "eval" / config / "metrics.json"
     metrics.parent.mkdir(parents=True)
     bins = [{"m_low": lo, "m_high": hi, "n": 800, "accuracy": a, "ci": [a - 0.03, a + 0.03]}
             for lo, hi, a in ((1e8, 1e9, 0.3), (1e9, 1e10, 0.6), (1e10, 1e11, 0.9))]
-    metrics.write_text(json.dumps({"config": config, "trained_on": config, "n": 10000, "roc_auc": 0.7,
+    metrics.write_text(json.dumps({"config": config, "trained_on": config, "data_version": reproduce.VERSION,
+                                   "n": 10000, "roc_auc": 0.7,
                                    "macro_only": {"n": 5000, "accuracy": 0.8}, "substructure_bins": bins}))
     later = time.time() + 5
     os.utime(metrics, (later, later))
@@ -115,7 +116,7 @@ def test_a_run_of_another_schedule_is_reported_and_left_alone(tmp_path):
     for c in ("nsub_p01", "anywhere_p01"):
         fake_done(tmp_path, c)
     run = tmp_path / "runs" / "nsub_p01"
-    (run / "run.json").write_text(json.dumps({"status": "finished",
+    (run / "run.json").write_text(json.dumps({"status": "finished", "data_version": reproduce.VERSION,
                                               "args": {"epochs": 25, "fine_tune_epochs": 5}}))
     study = reproduce.Study(tmp_path)
     assert study.other_schedule("nsub_p01") == (25, 5) and study.other_schedule("anywhere_p01") is None
@@ -160,6 +161,26 @@ def test_with_ship_a_network_is_shipped_once_its_run_is_done(tmp_path):
     assert "nsub_p01         build done, fit done, evaluate done, ship done" in result.stdout
     assert "nsub_p33         build done, fit done, evaluate done, ship left" in result.stdout
     assert f"1 step(s) left, about {reproduce.hours(reproduce.DEFAULT_SECONDS['ship'])}" in result.stdout
+
+
+def test_a_network_of_another_builder_version_is_not_done(tmp_path):
+    """A fit on an older build, or a shipped network measured on one, is left to do again."""
+    from lens_tfds.substructure.substructure_dataset_builder import Builder
+    assert reproduce.VERSION == str(Builder.VERSION)
+    fake_done(tmp_path, "nsub_p01")
+    study = reproduce.Study(tmp_path)
+    assert study.fit_done("nsub_p01")
+    run = tmp_path / "runs" / "nsub_p01" / "run.json"
+    run.write_text(json.dumps({**json.loads(run.read_text()), "data_version": "2.0.0"}))
+    assert not study.fit_done("nsub_p01")
+    shipped = tmp_path / "shipped" / "nsub_p01"
+    shipped.mkdir(parents=True)
+    args = {"epochs": reproduce.SCHEDULE[0], "fine_tune_epochs": reproduce.SCHEDULE[1]}
+    (shipped / "run.json").write_text(json.dumps({"status": "finished", "args": args, "data_version": "2.0.0"}))
+    for version, done in (("2.0.0", False), (None, False), (reproduce.VERSION, True)):
+        (shipped / "metrics.json").write_text(json.dumps({"data_version": version}))
+        (tmp_path / "runs" / "nsub_p01" / "run.json").unlink(missing_ok=True)  # WORK holds no other run
+        assert reproduce.Study(tmp_path, shipped=shipped.parent).shipped_done("nsub_p01") is done, version
 
 
 def test_a_fit_is_timed_while_it_runs(tmp_path):
