@@ -20,9 +20,10 @@ import os
 import shutil
 import tempfile
 
-from training.fit import (BACKUP_DIR, METRICS_FILE, MODEL_FILE, UsageError, check_inputs,
-                          compile_model, finish_run, make_callbacks, prepare_run_folder,
-                          sample_images, train_split, training_class_weights, training_data_version)
+from training.cli import UsageError
+from training.fit_run import (BACKUP_DIR, METRICS_FILE, MODEL_FILE, check_inputs, compile_model,
+                              finish_run, make_callbacks, prepare_run_folder, sample_images,
+                              train_split, training_class_weights, training_data_version)
 
 
 def cluster_from_env() -> dict | None:
