@@ -33,7 +33,7 @@ import numpy as np  # noqa: E402
 from matplotlib.colors import LogNorm  # noqa: E402
 from matplotlib.patches import Circle  # noqa: E402
 
-from training.cli import UsageError, fail  # noqa: E402  (one usage error for every tool)
+from lens_common.cli import UsageError, fail  # noqa: E402  (one usage error for every tool)
 
 ANNULUS_HALF_WIDTH = 0.3  # arcsec: the paper's 0.6"-wide annulus about the Einstein ring
 ANNULUS_MASS_RANGE = (4e6, 4e9)  # M_sun: the paper's grey histogram
@@ -416,7 +416,7 @@ def _save(fig, out: str, dpi: int) -> str:
 
 def load_examples(config_name: str, data_dir: str, split: str = "train", max_examples: int | None = None):
     """Examples (numpy dicts) of a built config, read with tensorflow_datasets."""
-    from training.data import DataError, check_built
+    from lens_common.built import DataError, check_built
 
     if not data_dir:
         raise UsageError("appendix needs --data_dir, the folder of a built config")

@@ -83,7 +83,8 @@ def main(argv=None) -> int:
     p.add_argument("--allow_unfinished", action="store_true",
                    help="ship the best network of a run that has not finished its schedule")
     args = p.parse_args(argv)
-    from training import cli, evaluate, runs
+    from lens_common import cli
+    from training import evaluate, runs
     try:
         dest = ship(args.run, args.data_dir, args.dest, args.allow_unfinished)
     except (ShipError, runs.RunError, evaluate.EvaluateError) as err:

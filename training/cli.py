@@ -1,20 +1,11 @@
-"""What the command-line tools share: argument types, the usage error, and exit codes.
+"""The argument types of the training tools' command lines (lens-fit, lens-evaluate, lens-predict).
 
-Exit codes: 0 success, 1 an input that could not be used (a file, a dataset), 2 bad usage (an
-argument, a folder that holds something else). Every failure is one line on stderr.
+Their usage error and exit codes are every tool's: `lens_common.cli`.
 """
 from __future__ import annotations
 
 import argparse
 import math
-import sys
-
-EXIT_FAILED_INPUT = 1
-EXIT_USAGE = 2
-
-
-class UsageError(Exception):
-    """Bad usage: reported as one line on stderr with exit code 2."""
 
 
 def positive_int(text: str) -> int:
@@ -47,10 +38,3 @@ def positive_float(text: str) -> float:
     if math.isinf(value):
         raise argparse.ArgumentTypeError(f"must be finite, got {value}")
     return value
-
-
-def fail(prog: str, err: Exception | str, code: int = EXIT_USAGE) -> int:
-    """Prints "PROG: error: ERR" as one line on stderr; returns `code` for the caller to exit with."""
-    print(f"{prog}: error: {str(err).splitlines()[0] if str(err) else type(err).__name__}",
-          file=sys.stderr)
-    return code

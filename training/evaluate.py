@@ -36,8 +36,9 @@ from pathlib import Path
 
 import numpy as np
 
+from lens_common.cli import fail
 from training import calibration, runs
-from training.cli import fail, positive_int
+from training.cli import positive_int
 from training.figures import plot_reliability, plot_sensitivity
 from training.metrics import DELTA_CHI2_EDGES, THRESHOLD, jsonable, limit_curve, rates_above, summarize
 

@@ -25,7 +25,7 @@ import argparse
 import os
 import sys
 
-from training.cli import UsageError, fail
+from lens_common.cli import UsageError, fail
 from training.fit_run import (BACKUP_DIR, METRICS_FILE, MODEL_FILE, check_inputs, compile_model,
                               finish_run, make_callbacks, make_parser, prepare_run_folder,
                               sample_images, train_split, training_class_weights,

@@ -18,7 +18,8 @@ import argparse
 import json
 import os
 
-from training.cli import UsageError, non_negative_int, positive_float, positive_int
+from lens_common.cli import UsageError
+from training.cli import non_negative_int, positive_float, positive_int
 from training.runs import MODEL_FILE, RUN_FILE
 
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")  # keep C++ start-up chatter out of the log

@@ -20,7 +20,7 @@ import os
 import shutil
 import tempfile
 
-from training.cli import UsageError
+from lens_common.cli import UsageError
 from training.fit_run import (BACKUP_DIR, METRICS_FILE, MODEL_FILE, check_inputs, compile_model,
                               finish_run, make_callbacks, prepare_run_folder, sample_images,
                               train_split, training_class_weights, training_data_version)

@@ -28,8 +28,9 @@ from pathlib import Path
 
 import numpy as np
 
+from lens_common.cli import fail
 from training import calibration, runs
-from training.cli import fail, positive_int
+from training.cli import positive_int
 
 IMAGE_SHAPE = (79, 79)  # models.INPUT_SHAPE[:2] (tested); not imported, so --help needs no Keras
 PIXEL_SCALE = 5.0 / 79  # arcsec, the datasets' (lens_tfds.config; tested)
