@@ -36,6 +36,15 @@ def fake_done(work: Path, config: str, train=80_000, epochs=3) -> None:
     os.utime(metrics, (later, later))
 
 
+def reproduce_main(capsys, *argv) -> str:
+    """Runs `scripts/reproduce.py ARGV` in this process (a process of its own would spend seconds
+    importing the simulator again); asserts it exits 0 and returns what it printed. The script's
+    own start, through reproduce.sh, is test_a_finished_study_is_reported_done_and_nothing_runs's."""
+    capsys.readouterr()
+    assert reproduce.main([str(a) for a in argv]) == 0
+    return capsys.readouterr().out
+
+
 def test_a_finished_study_is_reported_done_and_nothing_runs(tmp_path):
     for c in reproduce.CONFIGS:
         fake_done(tmp_path, c)
@@ -58,7 +67,7 @@ def test_a_finished_study_is_reported_done_and_nothing_runs(tmp_path):
         "90.0 / 90.0 / 90.0; AUC 0.700 / 0.700 / 0.700 | **no** |" in statements
 
 
-def test_what_is_left_and_its_expected_time(tmp_path):
+def test_what_is_left_and_its_expected_time(tmp_path, capsys):
     fine_tune = 6  # nsub_p01 stopped fine-tuning after 6 of its 30 epochs
     fake_done(tmp_path, "nsub_p01", epochs=reproduce.SCHEDULE[0] + fine_tune)
     fake_done(tmp_path, "nsub_p33", train=1_000)  # a --max_examples_per_split build: not done
@@ -81,14 +90,11 @@ def test_what_is_left_and_its_expected_time(tmp_path):
     os.utime(tmp_path / "eval" / "nsub_p01" / "metrics.json", (0, 0))
     assert ("nsub_p01", "evaluate") in [(c, s) for c, s, _ in study.left(["nsub_p01"])]
 
-    result = subprocess.run([sys.executable, str(ROOT / "scripts" / "reproduce.py"), str(tmp_path),
-                             "--configs", "nsub_p01", "nsub_p33", "single_p01", "--status"],
-                            capture_output=True, text=True, timeout=60)
-    assert result.returncode == 0, result.stderr
-    assert "nsub_p33         build left, fit 3/130 epochs, evaluate done" in result.stdout
+    out = reproduce_main(capsys, tmp_path, "--configs", "nsub_p01", "nsub_p33", "single_p01", "--status")
+    assert "nsub_p33         build left, fit 3/130 epochs, evaluate done" in out
     total = 600 + 103 * 10 + 600 + 106 * 10 + reproduce.DEFAULT_SECONDS["evaluate"] * 2
     assert f"6 step(s) left, about {reproduce.hours(total)} (fine-tuning taken as 6 epochs, the " \
-        "mean of 1 finished fit(s))" in result.stdout
+        "mean of 1 finished fit(s))" in out
     # Before any fit has finished, a fit is expected to take the whole schedule.
     assert reproduce.Study(tmp_path / "empty").fine_tune_epochs() == (reproduce.SCHEDULE[1], 0)
     assert reproduce.Study(tmp_path / "empty").left(["nsub_p10"])[1][2] == \
@@ -112,7 +118,7 @@ def test_step_times_travel_with_carry(tmp_path):
     assert reproduce.Study(tmp_path / "c").timings() == reproduce.DEFAULT_SECONDS
 
 
-def test_a_run_of_another_schedule_is_reported_and_left_alone(tmp_path):
+def test_a_run_of_another_schedule_is_reported_and_left_alone(tmp_path, capsys):
     for c in ("nsub_p01", "anywhere_p01"):
         fake_done(tmp_path, c)
     run = tmp_path / "runs" / "nsub_p01"
@@ -121,26 +127,22 @@ def test_a_run_of_another_schedule_is_reported_and_left_alone(tmp_path):
     study = reproduce.Study(tmp_path)
     assert study.other_schedule("nsub_p01") == (25, 5) and study.other_schedule("anywhere_p01") is None
     assert not study.fit_done("nsub_p01") and study.left(["nsub_p01", "anywhere_p01"]) == []
-    cmd = [sys.executable, str(ROOT / "scripts" / "reproduce.py"), str(tmp_path),
-           "--configs", "nsub_p01", "anywhere_p01"]
-    result = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
-    assert result.returncode == 0, result.stderr
-    assert "nsub_p01         build done, fit blocked, evaluate blocked" in result.stdout
-    assert "holds a run of 25 + 5 epochs, not the study's 100 + 30" in result.stdout
-    assert "blocked by runs of another schedule: nsub_p01" in result.stdout
-    assert "$ " not in result.stdout  # nothing ran: no fit refused by lens-fit, no mixed figure
+    cmd = [tmp_path, "--configs", "nsub_p01", "anywhere_p01"]
+    out = reproduce_main(capsys, *cmd)
+    assert "nsub_p01         build done, fit blocked, evaluate blocked" in out
+    assert "holds a run of 25 + 5 epochs, not the study's 100 + 30" in out
+    assert "blocked by runs of another schedule: nsub_p01" in out
+    assert "$ " not in out  # nothing ran: no fit refused by lens-fit, no mixed figure
     assert not (tmp_path / "figures" / "null_test.png").exists()
     # The same run is the study's when the study asks for its schedule.
     assert reproduce.Study(tmp_path, reproduce.study_schedule("--epochs 25 --fine_tune_epochs 5 --xla")
                            ).fit_done("nsub_p01")
     # --fit_args takes a value that starts with "--" as its own next argument, as a shell gives it.
-    result = subprocess.run(cmd + ["--status", "--fit_args", "--epochs 25 --fine_tune_epochs 5 --xla"],
-                            capture_output=True, text=True, timeout=60)
-    assert result.returncode == 0, result.stderr
-    assert "nsub_p01         build done, fit done, evaluate done" in result.stdout
+    out = reproduce_main(capsys, *cmd, "--status", "--fit_args", "--epochs 25 --fine_tune_epochs 5 --xla")
+    assert "nsub_p01         build done, fit done, evaluate done" in out
 
 
-def test_with_ship_a_network_is_shipped_once_its_run_is_done(tmp_path):
+def test_with_ship_a_network_is_shipped_once_its_run_is_done(tmp_path, capsys):
     for c in ("nsub_p01", "nsub_p33"):
         fake_done(tmp_path, c)
     shipped = tmp_path / "shipped"
@@ -154,13 +156,10 @@ def test_with_ship_a_network_is_shipped_once_its_run_is_done(tmp_path):
     assert study.ship_done("nsub_p01") and not study.ship_done("nsub_p33")
     assert [(c, s) for c, s, _ in study.left(["nsub_p01", "nsub_p33"])] == [("nsub_p33", "ship")]
     assert reproduce.Study(tmp_path).left(["nsub_p01", "nsub_p33"]) == []  # not shipping
-    result = subprocess.run([sys.executable, str(ROOT / "scripts" / "reproduce.py"), str(tmp_path),
-                             "--configs", "nsub_p01", "nsub_p33", "--ship", str(shipped), "--status"],
-                            capture_output=True, text=True, timeout=60)
-    assert result.returncode == 0, result.stderr
-    assert "nsub_p01         build done, fit done, evaluate done, ship done" in result.stdout
-    assert "nsub_p33         build done, fit done, evaluate done, ship left" in result.stdout
-    assert f"1 step(s) left, about {reproduce.hours(reproduce.DEFAULT_SECONDS['ship'])}" in result.stdout
+    out = reproduce_main(capsys, tmp_path, "--configs", "nsub_p01", "nsub_p33", "--ship", shipped, "--status")
+    assert "nsub_p01         build done, fit done, evaluate done, ship done" in out
+    assert "nsub_p33         build done, fit done, evaluate done, ship left" in out
+    assert f"1 step(s) left, about {reproduce.hours(reproduce.DEFAULT_SECONDS['ship'])}" in out
 
 
 def test_a_network_of_another_builder_version_is_not_done(tmp_path):
@@ -243,7 +242,7 @@ def test_a_fit_kept_with_carry_goes_on_in_another_work(tiny_data_dir, tmp_path, 
     assert not (carry / config).exists()
 
 
-def test_a_shipped_network_is_done_on_a_machine_without_its_run(tmp_path):
+def test_a_shipped_network_is_done_on_a_machine_without_its_run(tmp_path, capsys):
     fake_done(tmp_path / "old", "nsub_p10", epochs=reproduce.SCHEDULE[0] + 6)
     shipped = tmp_path / "shipped" / "nsub_p10"
     shipped.mkdir(parents=True)
@@ -255,12 +254,9 @@ def test_a_shipped_network_is_done_on_a_machine_without_its_run(tmp_path):
     assert study.metrics("nsub_p10") == shipped / "metrics.json"
     assert study.fine_tune_epochs() == (6, 1)  # from the shipped training history
     assert not reproduce.Study(tmp_path / "new").shipped_done("nsub_p10")  # without --ship
-    result = subprocess.run([sys.executable, str(ROOT / "scripts" / "reproduce.py"), str(tmp_path / "new"),
-                             "--configs", "nsub_p10", "--ship", str(shipped.parent), "--status"],
-                            capture_output=True, text=True, timeout=60)
-    assert result.returncode == 0, result.stderr
-    assert f"nsub_p10         done: shipped in {shipped}" in result.stdout
-    assert "everything is done" in result.stdout
+    out = reproduce_main(capsys, tmp_path / "new", "--configs", "nsub_p10", "--ship", shipped.parent, "--status")
+    assert f"nsub_p10         done: shipped in {shipped}" in out
+    assert "everything is done" in out
     # Another run of the config in WORK is trained, evaluated and shipped in its place.
     fake_done(tmp_path / "new", "nsub_p10")
     run = study.run("nsub_p10")

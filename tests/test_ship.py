@@ -1,9 +1,11 @@
 """scripts/ship.py: a finished run becomes a shipped folder the tools use; anything else is refused."""
 import json
+import shutil
 import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "scripts"))
@@ -12,25 +14,35 @@ import ship  # noqa: E402
 from conftest import TINY_CONFIG  # noqa: E402
 
 
-def _run(folder: Path, status: str) -> tuple[np.ndarray, np.ndarray]:
-    """A lens-fit-like RUN folder: paper_cnn after one Adam step, saved with its optimizer state.
-    Returns (its probabilities on a fixed batch, that batch)."""
+@pytest.fixture(scope="module")
+def network(tmp_path_factory) -> tuple[Path, np.ndarray, np.ndarray]:
+    """paper_cnn after one Adam step, saved with its optimizer state as lens-fit saves it: (its
+    model.keras, its probabilities on a fixed batch, that batch). Trained once for every run here."""
     from training import fit
     model = fit.compile_model("paper_cnn", 1e-3)
     rng = np.random.default_rng(0)
     x = rng.normal(size=(8, 79, 79, 1)).astype("float32")
     model.fit(x, np.arange(8) % 2, epochs=1, verbose=0)
+    path = tmp_path_factory.mktemp("network") / "model.keras"
+    model.save(path)
+    return path, model.predict(x, verbose=0), x
+
+
+def _run(folder: Path, status: str, network) -> tuple[np.ndarray, np.ndarray]:
+    """A lens-fit-like RUN folder holding `network`'s model.keras. Returns (its probabilities on a
+    fixed batch, that batch)."""
+    path, probs, x = network
     folder.mkdir(parents=True)
-    model.save(folder / "model.keras")
+    shutil.copyfile(path, folder / "model.keras")
     (folder / "run.json").write_text(json.dumps(
         {"status": status, "args": {"config": TINY_CONFIG, "model": "paper_cnn"}}))
     (folder / "metrics.csv").write_text("epoch,loss,val_accuracy\n0,1.39,0.5\n")
-    return model.predict(x, verbose=0), x
+    return probs, x
 
 
-def test_a_finished_run_ships_with_its_calibration_and_test_metrics(tiny_data_dir, tmp_path):
+def test_a_finished_run_ships_with_its_calibration_and_test_metrics(tiny_data_dir, tmp_path, network):
     from training import runs
-    probs, x = _run(tmp_path / "run", "finished")
+    probs, x = _run(tmp_path / "run", "finished", network)
     dest = ship.ship(tmp_path / "run", tiny_data_dir, tmp_path / "shipped" / TINY_CONFIG)
     assert sorted(p.name for p in dest.iterdir()) == sorted(ship.SHIPPED_FILES)
     assert [p.name for p in dest.parent.iterdir()] == [TINY_CONFIG]  # no staging folder left
@@ -45,8 +57,8 @@ def test_a_finished_run_ships_with_its_calibration_and_test_metrics(tiny_data_di
     assert (metrics["split"], metrics["n"], metrics["model_dir"]) == ("test", 16, str(dest))
 
 
-def test_an_unfinished_run_is_refused_and_the_shipped_folder_kept(tmp_path, capsys):
-    _run(tmp_path / "run", "running")
+def test_an_unfinished_run_is_refused_and_the_shipped_folder_kept(tmp_path, capsys, network):
+    _run(tmp_path / "run", "running", network)
     dest = tmp_path / "shipped" / TINY_CONFIG
     dest.mkdir(parents=True)
     (dest / "model.keras").write_text("the network shipped before")
@@ -56,10 +68,10 @@ def test_an_unfinished_run_is_refused_and_the_shipped_folder_kept(tmp_path, caps
     assert (dest / "model.keras").read_text() == "the network shipped before"
 
 
-def test_a_folder_without_a_network_or_its_history_is_refused(tmp_path, capsys):
+def test_a_folder_without_a_network_or_its_history_is_refused(tmp_path, capsys, network):
     assert ship.main([str(tmp_path), "--data_dir", str(tmp_path)]) == 1
     assert "no model.keras" in capsys.readouterr().err
-    _run(tmp_path / "run", "finished")
+    _run(tmp_path / "run", "finished", network)
     (tmp_path / "run" / "metrics.csv").unlink()
     assert ship.main([str(tmp_path / "run"), "--data_dir", str(tmp_path)]) == 1
     assert "has no metrics.csv, the training history" in capsys.readouterr().err
