@@ -88,10 +88,16 @@ class PeakRSS:
 
 
 class Cluster:
-    """`dask scheduler` and `dask worker` processes on 127.0.0.1, each in its own process group."""
+    """`dask scheduler` and `--workers` `dask worker` processes on 127.0.0.1, each in its own process group
+    (a worker is its nanny and the worker process it starts); the scheduler picks a free port. Each
+    process logs to NAME.log in `folder`. `pythonpath`: folders put first on the processes' PYTHONPATH,
+    for modules the workers must import by name (a function sent to them from an imported module, not
+    from a script: tests/test_dask_build.py passes its own folder and this one)."""
 
-    def __init__(self, folder: pathlib.Path, n_workers: int):
-        self.folder, self.procs = folder, []
+    def __init__(self, folder: pathlib.Path, n_workers: int, pythonpath=()):
+        self.folder, self.procs, self.workers = folder, [], []
+        self.env = None if not pythonpath else dict(
+            os.environ, PYTHONPATH=os.pathsep.join([*map(str, pythonpath), os.environ.get("PYTHONPATH", "")]))
         info = folder / "scheduler.json"
         self.scheduler = self._start("scheduler", ["dask", "scheduler", "--host", "127.0.0.1", "--port", "0",
                                                    "--no-dashboard", "--scheduler-file", str(info)])
@@ -100,12 +106,9 @@ class Cluster:
             if time.time() > deadline or self.scheduler.poll() is not None:
                 raise RuntimeError(f"the scheduler did not start; see {folder / 'scheduler.log'}")
             time.sleep(0.2)
-        time.sleep(0.2)
+        time.sleep(0.2)  # written whole
         self.address = json.loads(info.read_text())["address"]
-        self.workers = [self._start(f"worker{i}", ["dask", "worker", self.address, "--nthreads", "1",
-                                                   "--no-dashboard", "--host", "127.0.0.1", "--name", f"w{i}",
-                                                   "--death-timeout", "60"])
-                        for i in range(n_workers)]
+        self.workers = [self._start_worker(f"worker{i}", f"w{i}") for i in range(n_workers)]
         from distributed import Client
 
         self.client = Client(self.address, timeout=120)
@@ -113,19 +116,45 @@ class Cluster:
 
     def _start(self, name, cmd):
         log = open(self.folder / f"{name}.log", "w")
-        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, cwd=self.folder, start_new_session=True)
+        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, cwd=self.folder, env=self.env,
+                                start_new_session=True)
         self.procs.append(proc)
         return proc
 
+    def _start_worker(self, log_name, name):
+        return self._start(log_name, ["dask", "worker", self.address, "--nthreads", "1", "--no-dashboard",
+                                      "--host", "127.0.0.1", "--name", name, "--death-timeout", "60"])
+
     def made(self) -> int:
         """Examples lens_tfds has made in the workers' processes."""
-        return sum(self.client.run(_made_here, on_error="ignore").values())
+        return sum(n for _, n in self.client.run(_made_here, on_error="ignore").values())
+
+    def made_by_worker(self) -> dict[int, int]:
+        """{process group of a live worker: examples its worker process has made so far}; a worker
+        that does not answer (just killed, still listed by the scheduler) is left out."""
+        return {os.getpgid(pid): n for pid, n in self.client.run(_made_here, on_error="ignore").values()}
+
+    def kill(self, worker: subprocess.Popen) -> None:
+        """SIGKILL to a worker's nanny and worker process, as when its machine goes down."""
+        os.killpg(worker.pid, signal.SIGKILL)
+        worker.wait()
+
+    def replace_dead(self) -> None:
+        """A new worker in place of each dead one, and waits for the cluster to be whole again."""
+        for i, worker in enumerate(self.workers):
+            if worker.poll() is not None:
+                self.workers[i] = self._start_worker(f"worker{i}-again", f"w{i}-again")
+        self.client.wait_for_workers(len(self.workers), timeout=300)
+
+    def log(self) -> str:
+        """The end of each process's log."""
+        return "\n".join(f"--- {p.name}\n{p.read_text()[-2000:]}" for p in sorted(self.folder.glob("*.log")))
 
     def close(self) -> None:
         try:
             self.client.close()
         finally:
-            for proc in reversed(self.procs):
+            for proc in reversed(self.procs):  # workers first, the scheduler last
                 if proc.poll() is None:
                     os.killpg(proc.pid, signal.SIGTERM)
             for proc in self.procs:
@@ -136,9 +165,10 @@ class Cluster:
                     proc.wait()
 
 
-def _made_here() -> int:
+def _made_here() -> tuple[int, int]:
+    """Runs in a worker: (pid, examples lens_tfds has made in this process)."""
     mod = sys.modules.get("lens_tfds.example")
-    return mod._MADE["n"] if mod else 0
+    return os.getpid(), (mod._MADE["n"] if mod else 0)
 
 
 def tfds_build(config: str, data_dir: pathlib.Path, n: int | None, beam: str, peak: PeakRSS, log: pathlib.Path):

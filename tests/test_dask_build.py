@@ -1,9 +1,6 @@
 """Builds on a Dask cluster: `tfds build` on Beam's DaskRunner against a real `dask scheduler` and
 two `dask worker` processes on 127.0.0.1 (`lens_tfds.dask_runner`, docs/BENCHMARKS.md "Builds on Dask")."""
-import json
-import os
 import pathlib
-import signal
 import subprocess
 import sys
 import time
@@ -12,94 +9,24 @@ import apache_beam as beam
 import numpy as np
 import pytest
 from apache_beam.options.pipeline_options import PipelineOptions, StandardOptions
-from distributed import Client
 
 import lens_tfds  # noqa: F401  (registers the builder)
 import tensorflow_datasets as tfds
 from lens_tfds import dask_runner
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "benchmarks"))
+from dask_build import Cluster  # noqa: E402  (the cluster benchmarks/dask_build.py builds on)
+
 CONFIG = "nsub_p01"
 SPLITS = ("train", "validation", "test")
 
 
-class LocalCluster:
-    """A `dask scheduler` and `dask worker` processes on 127.0.0.1, each in its own process group
-    (a worker is its nanny and the worker process it starts); the scheduler picks a free port."""
-
-    def __init__(self, folder: pathlib.Path, n_workers: int = 2):
-        self.folder, self.procs, self.workers = folder, [], []
-        info = folder / "scheduler.json"
-        self.procs.append(self._start("scheduler", ["dask", "scheduler", "--host", "127.0.0.1", "--port", "0",
-                                                    "--no-dashboard", "--scheduler-file", str(info)]))
-        deadline = time.time() + 60
-        while not info.exists() and time.time() < deadline:
-            time.sleep(0.2)
-        time.sleep(0.2)  # written whole
-        self.address = json.loads(info.read_text())["address"]
-        for i in range(n_workers):
-            worker = self._start(f"worker{i}", self._worker_cmd(f"w{i}"))
-            self.procs.append(worker)
-            self.workers.append(worker)
-        self.client = Client(self.address, timeout=60)
-        self.client.wait_for_workers(n_workers, timeout=120)
-
-    def _start(self, name, cmd):
-        log = open(self.folder / f"{name}.log", "w")
-        # The workers import this module by name, for the functions of the small pipelines below.
-        env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(REPO / "tests"), os.environ.get("PYTHONPATH", "")]))
-        return subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, cwd=self.folder, env=env,
-                                start_new_session=True)
-
-    def made(self) -> dict[int, int]:
-        """{process group of a live worker: examples its worker process has made so far}; a worker
-        that does not answer (just killed, still listed by the scheduler) is left out."""
-        return {os.getpgid(pid): n for pid, n in self.client.run(_made_here, on_error="ignore").values()}
-
-    def kill(self, worker: subprocess.Popen) -> None:
-        """SIGKILL to a worker's nanny and worker process, as when its machine goes down."""
-        os.killpg(worker.pid, signal.SIGKILL)
-        worker.wait()
-
-    def replace_dead(self) -> None:
-        """A new worker in place of each dead one (so that later tests find the cluster whole)."""
-        for i, worker in enumerate(self.workers):
-            if worker.poll() is not None:
-                self.workers[i] = self._start(f"worker{i}-again", self._worker_cmd(f"w{i}-again"))
-                self.procs.append(self.workers[i])
-        self.client.wait_for_workers(len(self.workers), timeout=120)
-
-    def _worker_cmd(self, name):
-        return ["dask", "worker", self.address, "--nthreads", "1", "--no-dashboard", "--host", "127.0.0.1",
-                "--name", name, "--death-timeout", "60"]
-
-    def close(self) -> None:
-        try:
-            self.client.close()
-        finally:
-            for proc in reversed(self.procs):  # workers first, the scheduler last
-                if proc.poll() is None:
-                    os.killpg(proc.pid, signal.SIGTERM)
-            for proc in self.procs:
-                try:
-                    proc.wait(timeout=20)
-                except subprocess.TimeoutExpired:
-                    os.killpg(proc.pid, signal.SIGKILL)
-                    proc.wait()
-
-    def log(self) -> str:
-        return "\n".join(f"--- {p.name}\n{p.read_text()[-2000:]}" for p in sorted(self.folder.glob("*.log")))
-
-
-def _made_here():
-    """Runs in a worker: (pid, examples lens_tfds has made in this process)."""
-    mod = sys.modules.get("lens_tfds.example")
-    return os.getpid(), (mod._MADE["n"] if mod else 0)
-
-
 @pytest.fixture(scope="module")
 def cluster(tmp_path_factory):
-    c = LocalCluster(tmp_path_factory.mktemp("dask"))
+    # The workers import this module by name, for the functions of the small pipelines below, and
+    # dask_build, for the function that counts the examples they made.
+    c = Cluster(tmp_path_factory.mktemp("dask"), 2, pythonpath=[REPO / "tests", REPO / "benchmarks"])
     try:
         yield c
     finally:
@@ -158,11 +85,11 @@ def assert_not_loadable(data_dir):
 @pytest.mark.slow  # starts a Dask cluster
 def test_dask_build_gives_the_examples_of_a_build_without_beam(cluster, tmp_path):
     n = 8
-    before = sum(cluster.made().values())
+    before = cluster.made()
     build(tmp_path / "dask", n, on_dask(cluster.address))
     # Each example made once over the cluster: Beam's DaskRunner alone makes them again for every
     # side input of TFDS's writer (lens_tfds.dask_runner).
-    assert sum(cluster.made().values()) - before == 3 * n
+    assert cluster.made() - before == 3 * n
     build(tmp_path / "plain", n)
     dask_build, plain = decoded(tmp_path / "dask"), decoded(tmp_path / "plain")
     assert len(plain[0]) == 3 * n
@@ -173,15 +100,13 @@ def test_dask_build_gives_the_examples_of_a_build_without_beam(cluster, tmp_path
 def test_beams_dask_runner_runs_one_branch_and_ours_runs_all(cluster, tmp_path):
     """The reproduction in docs/BENCHMARKS.md: two independent branches, each touching files."""
 
+    def branches(p, folder):
+        for name in ("a", "b"):
+            (p | f"Create {name}" >> beam.Create([1, 2])
+             | f"Touch {name}" >> beam.Map(_touch, folder=folder, name=name))
+
     def run(runner, folder):
-        folder.mkdir()
-        options = PipelineOptions([f"--runner={runner}", f"--dask_client_address={cluster.address}"])
-        with beam.Pipeline(options=options) as p:
-            for name in ("a", "b"):
-                (p | f"Create {name}" >> beam.Create([1, 2])
-                 | f"Touch {name}" >> beam.Map(_touch, folder=str(folder), name=name))
-        p.result.client.close()  # the client DaskRunner made for this pipeline
-        return sorted(f.name for f in folder.iterdir())
+        return sorted(run_on_cluster(cluster, runner, folder, branches))
 
     assert run(dask_runner.BEAM_DASK_RUNNER, tmp_path / "beams") == ["b-1", "b-2"]
     assert run(dask_runner.QUALIFIED_NAME, tmp_path / "ours") == ["a-1", "a-2", "b-1", "b-2"]
@@ -189,20 +114,29 @@ def test_beams_dask_runner_runs_one_branch_and_ours_runs_all(cluster, tmp_path):
 
 @pytest.mark.slow  # starts a Dask cluster
 def test_a_side_input_does_not_compute_its_source_again(cluster, tmp_path):
+    def side_input(p, folder):
+        made = p | beam.Create(range(300)) | "Make" >> beam.Map(_touch, folder=folder, name="made")
+        total = beam.pvalue.AsSingleton(made | beam.CombineGlobally(_total))
+        _ = (made | "Use" >> beam.Map(_plus, total=total)
+             | "Count uses" >> beam.Map(_touch, folder=folder, name="used"))
+
     def run(runner, folder):
-        folder.mkdir()
-        options = PipelineOptions([f"--runner={runner}", f"--dask_client_address={cluster.address}"])
-        with beam.Pipeline(options=options) as p:
-            made = p | beam.Create(range(300)) | "Make" >> beam.Map(_touch, folder=str(folder), name="made")
-            total = beam.pvalue.AsSingleton(made | beam.CombineGlobally(_total))
-            _ = (made | "Use" >> beam.Map(_plus, total=total)
-                 | "Count uses" >> beam.Map(_touch, folder=str(folder), name="used"))
-        p.result.client.close()  # the client DaskRunner made for this pipeline
-        names = [f.name for f in folder.iterdir()]
+        names = run_on_cluster(cluster, runner, folder, side_input)
         return sum(n.startswith("made") for n in names), sum(n.startswith("used") for n in names)
 
     assert run(dask_runner.BEAM_DASK_RUNNER, tmp_path / "beams")[0] > 300  # once more for the side input
     assert run(dask_runner.QUALIFIED_NAME, tmp_path / "ours") == (300, 300)
+
+
+def run_on_cluster(cluster, runner, folder, pipeline):
+    """Runs on the cluster, with this Beam runner, what `pipeline(p, folder)` adds to a pipeline `p`;
+    returns the names of the files it left in `folder` (made new)."""
+    folder.mkdir()
+    options = PipelineOptions([f"--runner={runner}", f"--dask_client_address={cluster.address}"])
+    with beam.Pipeline(options=options) as p:
+        pipeline(p, str(folder))
+    p.result.client.close()  # the client DaskRunner made for this pipeline
+    return [f.name for f in folder.iterdir()]
 
 
 def _touch(x, folder, name):
@@ -248,7 +182,7 @@ def test_a_worker_killed_mid_build_the_build_completes_with_the_same_examples(cl
     and makes again the partitions it held; the build completes and holds the examples of a build
     without Beam. (Had it lost them, `check_split_sizes` would fail the build and keep nothing.)"""
     n = 400
-    before = cluster.made()
+    before = cluster.made_by_worker()
     log = open(tmp_path / "build.log", "w")
     proc = subprocess.Popen(build_cmd(tmp_path / "dask", n, on_dask(cluster.address)), stdout=log,
                             stderr=subprocess.STDOUT, cwd=REPO)
@@ -256,14 +190,14 @@ def test_a_worker_killed_mid_build_the_build_completes_with_the_same_examples(cl
     deadline = time.time() + 300
     try:
         while proc.poll() is None and time.time() < deadline:
-            made = {g: k - before.get(g, 0) for g, k in cluster.made().items()}
+            made = {g: k - before.get(g, 0) for g, k in cluster.made_by_worker().items()}
             if at_kill is None and sum(made.values()) >= 3 * n // 4:  # a quarter made: simulating
                 at_kill = made
                 victim = max(made, key=made.get)
                 cluster.kill(next(w for w in cluster.workers if w.pid == victim))
             time.sleep(0.1)
         rc = proc.wait(timeout=max(1, deadline - time.time()))
-        after = cluster.made()
+        after = cluster.made_by_worker()
     finally:
         if proc.poll() is None:
             proc.kill()
