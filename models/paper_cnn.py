@@ -60,7 +60,7 @@ def features(inputs, dense_units: int = 75, num_dense: int = 4, dense_batchnorm:
 
     dense_batchnorm: batch norm between each dense layer and its ReLU, as the convolutions have
     it (not in the paper's Table I): it keeps the dense units from dying in training
-    (docs/RESULTS.md, "Dead units")."""
+    (docs/experiments/dead_units.md)."""
     x = Standardize(name="standardize")(inputs)
     for i, (size, stride) in enumerate([(7, 2), (4, 3)], start=1):
         x = layers.Conv2D(16, size, strides=stride, padding="valid", kernel_initializer=INIT(),

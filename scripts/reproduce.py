@@ -47,7 +47,7 @@ VERSION = str(Builder.VERSION)  # a build, fit or evaluation of another builder 
 TRAIN_EXAMPLES = 80_000
 SCHEDULE = (100, 30)  # lens-fit's default schedule, the paper's: 100 epochs + up to 30
 # Step times before any are measured in WORK: on the project's 2-core VM (2026-12-16) a full
-# build took 23.5 min (docs/RESULTS.md) and lens-fit's 80,000-image epochs about 130 s
+# build took 23.5 min (docs/experiments/superseded_builders.md) and lens-fit's 80,000-image epochs about 130 s
 # (1 replica, batch 64, d4). An evaluation of a 10,000-image test split takes about a minute.
 RESUME_FILES = ("run.json", "metrics.csv", "model.keras", "backup")  # what lens-fit resumes from
 DEFAULT_SECONDS = {"build": 23.5 * 60, "epoch": 130.0, "evaluate": 90.0, "ship": 150.0}

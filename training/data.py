@@ -8,7 +8,7 @@ augmentation (`AUGMENTATIONS`); validation and test batches are neither shuffled
 - `rotate`: a uniform angle in [0, 2 pi), as the paper does, resampled by `ROTATE_INTERPOLATION`.
 - `d4_rotate`: a random reflection, then a uniform angle: every rotation and reflection.
 - `none`: the images as stored.
-Why d4 is the default and which interpolation `rotate` uses: docs/RESULTS.md, "Augmentation"
+Why d4 is the default and which interpolation `rotate` uses: docs/experiments/augmentation.md
 (`python benchmarks/rotation.py`).
 
 Corners that a rotation brings in from outside the square are filled by reflection across the

@@ -235,7 +235,7 @@ def sample_images(args: argparse.Namespace) -> dict:
     if not args.num_log_images:
         return {}
     # From uncached twins of the pipelines: a partial read of a cached dataset here left the
-    # validation cache holding only the images read (docs/RESULTS.md, builder 1.2.0).
+    # validation cache holding only the images read (docs/experiments/superseded_builders.md, builder 1.2.0).
     k = args.num_log_images
     pick = lambda split, training: next(iter(data.get_dataset(  # noqa: E731
         args.config, args.data_dir, split, k, training, args.seed, cache=False,

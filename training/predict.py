@@ -8,8 +8,8 @@ are read from their first HDU that holds an image. A larger FITS image, such as 
 needs a celestial WCS: the 79 x 79 pixels around --center (ICRS degrees; default the image's
 centre) are cut from it with astropy's Cutout2D, after its pixel scale is checked against the
 training data's 0.0633" (within SCALE_TOLERANCE; a warning beyond 1%). Nothing is resampled:
-interpolation smooths the noise and moves the arcs by about a subhalo's signal (docs/RESULTS.md,
-"Augmentation"). Flux units do not matter to the shipped networks, which standardise each image
+interpolation smooths the noise and moves the arcs by about a subhalo's signal (docs/experiments/
+augmentation.md). Flux units do not matter to the shipped networks, which standardise each image
 (mean 0, standard deviation 1) first; the noise relative to the arcs does, and the training
 lenses have an Einstein radius of 1" and a 0.07" PSF, and no light of the lens galaxy: an image
 whose centre is bright, as that light makes it, is still classified, with a warning on stderr
