@@ -26,17 +26,20 @@ def _nfw_unit_angles(concentration: float, z_lens: float, z_source: float) -> tu
 
 
 def nfw_angles(mass, concentration: float, z_lens: float, z_source: float):
-    """lenstronomy NFW parameters of M200 masses (M_sun).
+    """lenstronomy NFW parameters of M200 masses (M_sun), today's conversion.
 
     Returns (Rs, alpha_Rs): scale radius and deflection at Rs, both arcsec, arrays like `mass`.
     At fixed concentration r200, hence Rs, grows as M^(1/3) and alpha_Rs as rho0 Rs^2, so
     lenstronomy's `nfw_physical2angle` of 1 M_sun, scaled, is its value for any mass (to
     rounding), without astropy distances per catalog.
     """
-    mass = np.asarray(mass, dtype=np.float64)
-    rs1, alpha1 = _nfw_unit_angles(float(concentration), float(z_lens), float(z_source))
-    scale = np.cbrt(mass)
-    return rs1 * scale, alpha1 * scale**2
+    return _scaled(mass, _nfw_unit_angles(float(concentration), float(z_lens), float(z_source)))
+
+
+def _scaled(mass, unit_angles: tuple[float, float]):
+    """(Rs, alpha_Rs) of M200 masses from those of 1 M_sun: Rs ~ M^(1/3), alpha_Rs ~ M^(2/3)."""
+    scale = np.cbrt(np.asarray(mass, dtype=np.float64))
+    return unit_angles[0] * scale, unit_angles[1] * scale**2
 
 
 # lenstronomy's NFWParam.rhoc until 2020-12-12: the z = 0 critical density, h^2 M_sun / Mpc^3
@@ -64,10 +67,7 @@ def nfw_angles_2019(mass, concentration: float, z_lens: float, z_source: float):
     r200 encloses 200 x the z = 0 critical density in comoving units, a physical threshold of
     200 rho_crit,0 (1 + z_lens)^3. Returns (Rs, alpha_Rs), arcsec, arrays like `mass`; the
     same M^(1/3) and M^(2/3) scalings as `nfw_angles`."""
-    mass = np.asarray(mass, dtype=np.float64)
-    rs1, alpha1 = _nfw_unit_angles_2019(float(concentration), float(z_lens), float(z_source))
-    scale = np.cbrt(mass)
-    return rs1 * scale, alpha1 * scale**2
+    return _scaled(mass, _nfw_unit_angles_2019(float(concentration), float(z_lens), float(z_source)))
 
 
 def nfw_angles_of(convention: str, mass, concentration: float, z_lens: float, z_source: float):
