@@ -66,11 +66,11 @@ def epochs_in(run: Path) -> int:
 
 def train_images(name: str, args) -> int:
     """How many images one epoch of candidate `name` trains on: the first --train_examples,
-    less the positives its cut leaves out (`training.data.label_counts`)."""
+    less the positives its cut (run.json's `min_train_m_high`) leaves out
+    (`training.data.label_counts`)."""
     from training import data
 
-    extra = CANDIDATES[name][0]
-    cut = float(extra[extra.index("--min_train_m_high") + 1]) if "--min_train_m_high" in extra else None
+    cut = json.loads((args.out / name / "run" / "run.json").read_text())["args"].get("min_train_m_high")
     return int(data.label_counts(args.config, args.data_dir, f"train[:{args.train_examples}]", cut).sum())
 
 

@@ -31,7 +31,7 @@ def test_two_candidates_train_on_the_same_images_and_rank_on_validation(tiny_dat
     labels = np.array([r["label"] for r in rows])
     m_high = np.array([r["m_high"] for r in rows])
     args = recipe_search.main.__globals__["argparse"].Namespace(
-        config=TINY_CONFIG, data_dir=tiny_data_dir, train_examples=12)
+        config=TINY_CONFIG, data_dir=tiny_data_dir, train_examples=12, out=out)
     assert recipe_search.train_images("paper", args) == 12
     assert recipe_search.train_images("cut_1e9", args) == int(np.sum((labels == 0) | (m_high >= 1e9))) < 12
     table = printed.strip().splitlines()[-4:]
