@@ -42,7 +42,7 @@ def with_lens_light(index: int, ratios=RATIOS) -> np.ndarray:
     at each ratio (one noise draw per ratio, seeded by the index)."""
     config = CONFIGS["nsub_p01"]
     ex = lens_tfds.generate_example("nsub_p01", "test", index)
-    sigma = float(ex["noise"]["sigma"])  # the arcs' Gaussian sigma, p x their mean signal
+    sigma = float(ex["noise"]["sigma"])  # the example's Gaussian sigma
     rng = np.random.default_rng(index)
     out = []
     for ratio in ratios:

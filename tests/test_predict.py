@@ -247,7 +247,7 @@ def test_lens_predict_classifies_the_cutout_of_a_survey_image(run_dir, tmp_path,
 
 def _with_lens_light(ex, ratio):
     """Example `ex` observed with a de Vaucouleurs lens light (R_sersic = theta_E) whose surface
-    brightness at theta_E is `ratio` x the mean arc signal (sigma / p), through lenstronomy."""
+    brightness at theta_E is `ratio` x the mean arc signal (`lens_light`), through lenstronomy."""
     import lens_tfds
     from lens_tfds import noise
     from lens_tfds.example import lens_light
