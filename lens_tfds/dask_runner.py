@@ -15,7 +15,10 @@ This module's `DaskRunner` is Beam's with its bag visitor wrapped: before the vi
 transforms that read each PCollection; a bag that is read as a side input or by more than one
 transform is persisted on the cluster as soon as it is made (so it is computed once, and what
 reads it reads the stored partitions); and the bag it leaves last depends on every bag that no
-transform reads (the leaves), without bringing their elements back to the client.
+transform reads (the leaves), without bringing their elements back to the client. Only the side
+inputs (small aggregates in a TFDS build) are held by the client to the end; a bag read by several
+transforms as their main input is freed by the scheduler once they are done (TFDS's serialized
+examples and its shards grouped by key: held to the end, they were two copies of the split).
 
 Beam 2.78 does not resolve `runner=DaskRunner` either (the name is missing from
 `StandardOptions.KNOWN_RUNNER_NAMES`): the builder runs its pipelines inside
@@ -41,9 +44,11 @@ def _nothing(partition) -> list:
     return []
 
 
-def readers(root) -> collections.Counter:
-    """{id(PCollection): how many primitive transforms under `root` read it} (a side input: 2)."""
+def readers(root) -> tuple[collections.Counter, set]:
+    """({id(PCollection): how many primitive transforms under `root` read it} (a side input: 2),
+    {id(PCollection) read as a side input})."""
     counts: collections.Counter = collections.Counter()
+    sides = set()
     stack = [root]
     while stack:
         node = stack.pop()
@@ -53,7 +58,8 @@ def readers(root) -> collections.Counter:
         counts.update(id(v) for v in node.inputs)
         for side in node.side_inputs:
             counts[id(side.pvalue)] += _SIDE
-    return counts
+            sides.add(id(side.pvalue))
+    return counts, sides
 
 
 @functools.cache
@@ -72,11 +78,12 @@ def _runner_class():
             self.inner = inner
             self.bags = inner.bags  # what DaskRunner.run_pipeline reads after the visit
             self.readers: collections.Counter = collections.Counter()
+            self.sides: set = set()
             self.persisted = persisted
 
         def enter_composite_transform(self, transform_node) -> None:
             if transform_node.parent is None:  # the pipeline's root: entered first
-                self.readers = readers(transform_node)
+                self.readers, self.sides = readers(transform_node)
             self.inner.enter_composite_transform(transform_node)
 
         def leave_composite_transform(self, transform_node) -> None:
@@ -96,7 +103,8 @@ def _runner_class():
                 from distributed import get_client  # the client that DaskRunner.run_pipeline made
 
                 self.bags[transform_node] = get_client().persist(bag)
-                self.persisted.append(self.bags[transform_node])
+                if any(id(out) in self.sides for out in transform_node.outputs.values()):
+                    self.persisted.append(self.bags[transform_node])
 
     class DaskRunner(beam_dask.DaskRunner):
         """Beam's DaskRunner: computes every leaf, and each bag read more than once only once."""
@@ -107,8 +115,9 @@ def _runner_class():
         def run_pipeline(self, pipeline, options):
             self._persisted = []
             result = super().run_pipeline(pipeline, options)
-            # The persisted bags live on the cluster while the client holds them. Side inputs reach
-            # them from inside tasks (not as graph dependencies), so hold them while the result lives.
+            # A persisted bag lives on the cluster while the client holds it or a task still needs it.
+            # Side inputs are reached from inside tasks (not as graph dependencies): hold them while
+            # the result lives.
             result.persisted, self._persisted = self._persisted, []
             return result
 

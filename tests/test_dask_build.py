@@ -128,6 +128,36 @@ def test_a_side_input_does_not_compute_its_source_again(cluster, tmp_path):
     assert run(dask_runner.QUALIFIED_NAME, tmp_path / "ours") == (300, 300)
 
 
+@pytest.mark.slow  # starts a Dask cluster
+def test_a_bag_read_by_several_transforms_is_freed_once_they_are_done(cluster, tmp_path):
+    """40 MB of elements read by two transforms and a side input, as TFDS's serialized examples: once
+    the pipeline is done, the cluster holds only what the side input made (bytes, not elements)."""
+    options = PipelineOptions([f"--runner={dask_runner.QUALIFIED_NAME}", f"--dask_client_address={cluster.address}"])
+    with beam.Pipeline(options=options) as p:
+        made = p | beam.Create(range(40)) | "Make" >> beam.Map(_megabyte)
+        largest = beam.pvalue.AsSingleton(made | beam.Map(len) | beam.CombineGlobally(max))
+        _ = made | "Check" >> beam.Map(_at_most, largest=largest)
+        _ = made | "Count" >> beam.combiners.Count.Globally()
+    try:
+        held = cluster.client.run_on_scheduler(_bytes_in_memory)
+    finally:
+        p.result.client.close()
+    assert 0 < held < 2 ** 20, held  # the side input's few bytes; 40 MB if the client held `made`
+
+
+def _megabyte(x):
+    return bytes([x]) * 2 ** 20
+
+
+def _at_most(x, largest):
+    assert len(x) <= largest
+    return len(x)
+
+
+def _bytes_in_memory(dask_scheduler):
+    return sum(ts.nbytes for ts in dask_scheduler.tasks.values() if ts.state == "memory")
+
+
 def run_on_cluster(cluster, runner, folder, pipeline):
     """Runs on the cluster, with this Beam runner, what `pipeline(p, folder)` adds to a pipeline `p`;
     returns the names of the files it left in `folder` (made new)."""
