@@ -32,6 +32,10 @@ CANDIDATES = {
                       "the cut, trained to name the most massive subhalo's cell"),
     "cut_1e9_bn": (["--min_train_m_high", "1e9", "--model", "paper_cnn_bn"],
                    "the cut, batch norm before each dense ReLU"),
+    "cut_1e9_deep": (["--min_train_m_high", "1e9", "--model", "paper_cnn_deep"],
+                     "the cut, a third convolution (3x3, 16 channels)"),
+    "cut_1e9_wide": (["--min_train_m_high", "1e9", "--model", "paper_cnn_wide"],
+                     "the cut, 32 channels in each convolution, dense batch norm"),
 }
 RANK_BINS = ((1e9, 5e9), (5e9, 1e10))
 

@@ -15,6 +15,12 @@ from models.paper_cnn import INPUT_SHAPE, NUM_CLASSES
 _REGISTRY = {
     "paper_cnn": paper_cnn.make_model,
     "paper_cnn_bn": functools.partial(paper_cnn.make_model, dense_batchnorm=True, name="paper_cnn_bn"),
+    # More capacity at the paper's resolution (issue "A detector beyond the paper's recipe"):
+    # twice the channels, with the dense batch norm (a 48-channel net without it collapsed), or
+    # a third convolution.
+    "paper_cnn_wide": functools.partial(paper_cnn.make_model, filters=32, dense_batchnorm=True,
+                                        name="paper_cnn_wide"),
+    "paper_cnn_deep": functools.partial(paper_cnn.make_model, third_conv=True, name="paper_cnn_deep"),
     "paper_cnn_where": where_cnn.make_model,
     "resnet": resnet.make_model,
 }

@@ -54,16 +54,21 @@ class Standardize(layers.Layer):
         return {**super().get_config(), "epsilon": self.epsilon}
 
 
-def features(inputs, dense_units: int = 75, num_dense: int = 4, dense_batchnorm: bool = False):
+def features(inputs, dense_units: int = 75, num_dense: int = 4, dense_batchnorm: bool = False,
+             filters: int = 16, third_conv: bool = False):
     """Returns the paper's network up to its output layer: standardise, two convolutions with
     batch norm and ReLU, flatten, `num_dense` ReLU dense layers (a (B, dense_units) tensor).
 
     dense_batchnorm: batch norm between each dense layer and its ReLU, as the convolutions have
     it (not in the paper's Table I): it keeps the dense units from dying in training
-    (docs/experiments/dead_units.md)."""
+    (docs/experiments/dead_units.md).
+    filters: channels of each convolution (the paper's 16).
+    third_conv: a third convolution (3x3, stride 1, padded: still 12 x 12) with batch norm and
+    ReLU after the second, so the flattened size and the dense layers stay the paper's."""
     x = Standardize(name="standardize")(inputs)
-    for i, (size, stride) in enumerate([(7, 2), (4, 3)], start=1):
-        x = layers.Conv2D(16, size, strides=stride, padding="valid", kernel_initializer=INIT(),
+    convs = [(7, 2, "valid"), (4, 3, "valid")] + ([(3, 1, "same")] if third_conv else [])
+    for i, (size, stride, padding) in enumerate(convs, start=1):
+        x = layers.Conv2D(filters, size, strides=stride, padding=padding, kernel_initializer=INIT(),
                           name=f"conv{i}")(x)
         x = layers.BatchNormalization(name=f"bn{i}")(x)
         x = layers.ReLU(name=f"relu{i}")(x)
@@ -122,10 +127,12 @@ def blind_images(units: dict, n: int) -> np.ndarray:
 
 
 def make_model(input_shape=INPUT_SHAPE, num_classes: int = NUM_CLASSES, dense_units: int = 75,
-               num_dense: int = 4, dense_batchnorm: bool = False, name: str = "paper_cnn") -> keras.Model:
-    """Returns the paper's CNN (uncompiled) mapping raw images to class probabilities."""
+               num_dense: int = 4, dense_batchnorm: bool = False, filters: int = 16,
+               third_conv: bool = False, name: str = "paper_cnn") -> keras.Model:
+    """Returns the paper's CNN (uncompiled) mapping raw images to class probabilities; the
+    keywords past num_classes are `features`'."""
     inputs = keras.Input(shape=input_shape, name="image")
-    x = features(inputs, dense_units, num_dense, dense_batchnorm)
+    x = features(inputs, dense_units, num_dense, dense_batchnorm, filters, third_conv)
     outputs = layers.Dense(num_classes, activation="softmax", kernel_initializer=INIT(),
                            name="probabilities")(x)
     return keras.Model(inputs, outputs, name=name)

@@ -73,6 +73,22 @@ def test_paper_cnn_bn_adds_batch_norm_before_each_dense_relu(cnn):
     assert bn.get_layer("dense1").output.shape == (None, 75)
 
 
+def test_the_wide_and_deep_paper_cnns_keep_the_paper_s_resolution():
+    wide, deep = models.build_model("paper_cnn_wide"), models.build_model("paper_cnn_deep")
+    assert wide.get_layer("relu2").output.shape == (None, 12, 12, 32)
+    assert deep.get_layer("relu3").output.shape == (None, 12, 12, 16)
+    # wide: conv1 7*7*32+32, conv2 4*4*32*32+32, bn 2 x 2 x 32, dense1 4608*75+75, 3 x (75*75+75),
+    # dense bn 4 x 2 x 75, output 75*2+2.
+    assert sum(int(np.prod(w.shape)) for w in wide.trainable_weights) == (
+        7 * 7 * 32 + 32 + 16 * 32 * 32 + 32 + 4 * 32 + 4608 * 75 + 75 + 3 * (75 * 75 + 75) + 600 + 152)
+    # deep: the paper's 195,103 plus a 3x3 16 -> 16 convolution and its batch norm.
+    assert sum(int(np.prod(w.shape)) for w in deep.trainable_weights) == 195_103 + 9 * 16 * 16 + 16 + 2 * 16
+    images = np.random.default_rng(0).gamma(2.0, size=(3, 79, 79, 1)).astype(np.float32)
+    for net in (wide, deep):
+        p = net.predict(images, verbose=0)
+        np.testing.assert_allclose(p.sum(axis=1), 1.0, rtol=1e-5)
+
+
 def test_a_network_with_a_dense_layer_off_is_blind_to_every_image():
     keras.utils.set_random_seed(0)
     model = models.build_model("paper_cnn")
