@@ -570,3 +570,37 @@ def test_fit_streams_with_a_cut_and_records_the_simulators_version(data_dir, tmp
     assert run["status"] == "finished" and run["args"]["min_train_m_high"] == 3e9
     assert run["class_weights"] == {"0": 2.0, "1": 2.0}  # every streamed batch is half of each class
     assert run["data_version"] == builder_version()
+
+
+class FirstWeights(keras.callbacks.Callback):
+    """Keeps the model's weights as training begins."""
+
+    def on_train_begin(self, logs=None):
+        self.weights = [np.array(w) for w in self.model.get_weights()]
+
+
+def test_init_model_starts_from_a_saved_network_of_the_same_layers(data_dir, tmp_path, capsys):
+    first = tmp_path / "first"
+    fit.train(fit.make_parser().parse_args(fit_argv(data_dir, first, "--epochs", "1", "--fine_tune_epochs", "0")))
+    saved = keras.models.load_model(first / "model.keras", compile=False).get_weights()
+    seen = FirstWeights()
+    argv = fit_argv(data_dir, tmp_path / "second", "--epochs", "1", "--fine_tune_epochs", "0", "--seed", "7",
+                    "--init_model", str(first / "model.keras"))
+    state = fit.train(fit.make_parser().parse_args(argv), extra_callbacks=[seen])
+    assert state["args"]["init_model"] == str(first / "model.keras")
+    assert len(seen.weights) == len(saved)
+    for got, want in zip(seen.weights, saved):
+        np.testing.assert_array_equal(got, want)
+    # a fresh network of that seed starts elsewhere
+    fresh = FirstWeights()
+    fit.train(fit.make_parser().parse_args(fit_argv(data_dir, tmp_path / "third", "--epochs", "1",
+                                                    "--fine_tune_epochs", "0", "--seed", "7")),
+              extra_callbacks=[fresh])
+    assert not np.array_equal(fresh.weights[0], saved[0])
+    # another architecture, or no file, is a usage error before any run folder
+    err = run_main_expecting_error(fit_argv(data_dir, tmp_path / "deep", "--model", "paper_cnn_deep",
+                                            "--init_model", str(first / "model.keras")), capsys)
+    assert "do not fit --model paper_cnn_deep" in err and not (tmp_path / "deep").exists()
+    err = run_main_expecting_error(fit_argv(data_dir, tmp_path / "none", "--init_model", str(tmp_path / "x.keras")),
+                                   capsys)
+    assert "--init_model" in err and "no such file" in err and not (tmp_path / "none").exists()

@@ -148,7 +148,8 @@ def train(args: argparse.Namespace, extra_callbacks=()) -> dict:
     samples = sample_images(args)
 
     with strategy.scope():
-        model = compile_model(args.model, args.learning_rate, jit_compile=True if args.xla else "auto")
+        model = compile_model(args.model, args.learning_rate, jit_compile=True if args.xla else "auto",
+                              init_model=args.init_model)
     print(f"XLA: {'on' if model.jit_compile else 'off'}", flush=True)
     callbacks = make_callbacks(args, args.out, resume_epoch, history, samples)
     callbacks.append(keras.callbacks.BackupAndRestore(os.path.join(args.out, BACKUP_DIR)))

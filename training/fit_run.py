@@ -32,7 +32,7 @@ BACKUP_DIR = "backup"
 # cpu_replicas may change between attempts (moved data, another machine).
 RUN_KEYS = ("config", "model", "epochs", "fine_tune_epochs", "patience", "batch_size", "seed",
             "learning_rate", "fine_tune_learning_rate", "augment", "train_examples", "stream",
-            "examples_per_epoch", "min_train_m_high")
+            "examples_per_epoch", "min_train_m_high", "init_model")
 
 
 def make_parser() -> argparse.ArgumentParser:
@@ -66,6 +66,10 @@ def make_parser() -> argparse.ArgumentParser:
                         "training, stored or --stream; class weights count what is left; "
                         "validation, test and model selection keep the config's mix "
                         "(default: %(default)s, the paper's mix)")
+    p.add_argument("--init_model", default=None, metavar="MODEL",
+                   help="start from the weights of this saved network (a model.keras of the same "
+                        "--model, e.g. the previous stage of a curriculum) instead of fresh ones; "
+                        "the optimizer starts afresh")
     p.add_argument("--stream", action="store_true",
                    help="train on examples simulated on the fly (seeds disjoint from the stored "
                         "splits; training.stream), validating on the stored validation split")
@@ -181,25 +185,46 @@ def make_callbacks(args, out: str, resume_epoch: int, history: list[dict], sampl
 
 # ----------------------------------------------------------------------------- training
 
-def compile_model(name: str, learning_rate: float, jit_compile="auto"):
-    """Returns `models.build_model(name)` compiled with Adam, NLL loss and accuracy."""
+def compile_model(name: str, learning_rate: float, jit_compile="auto", init_model: str | None = None):
+    """Returns `models.build_model(name)` compiled with Adam, NLL loss and accuracy; with
+    `init_model`, holding that saved network's weights (UsageError if its layers differ)."""
     import keras
     import models
 
     model = models.build_model(name)
+    if init_model:
+        model.set_weights(saved_weights(init_model, model))
     model.compile(optimizer=keras.optimizers.Adam(learning_rate),
                   loss=keras.losses.SparseCategoricalCrossentropy(),  # NLL of softmax output
                   metrics=["accuracy"], jit_compile=jit_compile)
     return model
 
 
+def saved_weights(path: str, model) -> list:
+    """Returns the weights of the network saved at `path` (a .keras file), for `model`; raises
+    UsageError if there is no such file or its weights do not fit `model`'s."""
+    import keras
+    import models  # noqa: F401  (registers the custom layers)
+
+    if not os.path.isfile(path):
+        raise UsageError(f"--init_model {path}: no such file")
+    saved = keras.models.load_model(path, compile=False)
+    if [tuple(w.shape) for w in saved.weights] != [tuple(w.shape) for w in model.weights]:
+        raise UsageError(f"--init_model {path} is a {saved.name} network whose weights do not fit "
+                         f"--model {model.name}")
+    return saved.get_weights()
+
+
 def check_inputs(args: argparse.Namespace) -> None:
-    """Raises UsageError for an unknown model and DataError for a config not built."""
+    """Raises UsageError for an unknown model or an --init_model that does not fit it, and
+    DataError for a config not built."""
     import models
     from training import data
 
     if args.model not in models.available_models():
         raise UsageError(f"unknown model {args.model!r}; available: {', '.join(models.available_models())}")
+    if args.init_model:
+        saved_weights(args.init_model, models.build_model(args.model))
     data.check_built(args.config, args.data_dir)
 
 

@@ -112,7 +112,7 @@ def train(args, config: dict, extra_callbacks=()) -> dict:
     train_ds, val_ds = distributed_datasets(args, strategy, workers, split, global_batch, steps)
 
     with strategy.scope():
-        model = compile_model(args.model, args.learning_rate)
+        model = compile_model(args.model, args.learning_rate, init_model=args.init_model)
         model.optimizer.build(model.trainable_variables)
         epoch_var = tf.Variable(0, dtype=tf.int64, trainable=False, name="epoch")
     checkpoint = tf.train.Checkpoint(model=model, optimizer=model.optimizer, epoch=epoch_var)
