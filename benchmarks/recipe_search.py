@@ -4,7 +4,8 @@
         [--epochs 20] [--candidates paper cut_1e9 ...] [--table]
 
 Every candidate is one `lens-fit` run on the same first `--train_examples` training images of
-`--config`, with the same seed and the same number of epochs at 1e-3 (no fine-tuning), then one
+`--config`, with the same seed and the same number of epochs at 1e-3 (no fine-tuning; a staged
+candidate, STAGES, is a chain of runs whose epochs add up to the same), then one
 `lens-evaluate` of its best epoch (by validation accuracy, lens-fit's choice) on the whole
 validation split, which keeps the config's mix. Candidates are ranked by validation TPR at 10%
 FPR in (1 - 5) x 1e9 and (5 - 10) x 1e9 M_sun, and each reports its training speed (images/s
@@ -37,14 +38,34 @@ CANDIDATES = {
     "cut_1e9_wide": (["--min_train_m_high", "1e9", "--model", "paper_cnn_wide"],
                      "the cut, 32 channels in each convolution, dense batch norm"),
 }
+# Candidates trained in stages: (cut, share of --epochs) each, a lens-fit run started from the best
+# network of the stage before (--init_model; Adam starts afresh); the last stage is the candidate's run/.
+STAGES = {"curriculum": ((1e10, 0.2), (3e9, 0.2), (1e9, 0.6))}
+CANDIDATES["curriculum"] = ([], "the cut lowered over the epochs: 1e10 for 4, 3e9 for 4, then 1e9 for 12")
 RANK_BINS = ((1e9, 5e9), (5e9, 1e10))
 
 
-def fit_args(name: str, args) -> list[str]:
-    """The lens-fit command line of candidate `name` under the protocol of `args`."""
-    extra, _ = CANDIDATES[name]
-    return ["lens-fit", "--config", args.config, "--data_dir", args.data_dir, "--out", str(args.out / name / "run"),
-            "--train_examples", str(args.train_examples), "--epochs", str(args.epochs), "--fine_tune_epochs", "0",
+def stage_runs(name: str, args) -> list[tuple[Path, list[str]]]:
+    """[(run folder, lens-fit arguments beyond the protocol's)] of candidate `name`, in order; one
+    for a candidate of one stage. A staged candidate's stages share --epochs as STAGES says."""
+    if name not in STAGES:
+        return [(args.out / name / "run", ["--epochs", str(args.epochs), *CANDIDATES[name][0]])]
+    runs = []
+    for i, (cut, share) in enumerate(STAGES[name]):
+        epochs = max(1, round(share * args.epochs))
+        last = i == len(STAGES[name]) - 1
+        init = ["--init_model", str(runs[-1][0] / "model.keras")] if runs else []
+        runs.append((args.out / name / ("run" if last else f"stage{i}"),
+                     ["--epochs", str(epochs), "--min_train_m_high", f"{cut:g}", *init]))
+    return runs
+
+
+def fit_args(name: str, args, stage: int = -1) -> list[str]:
+    """The lens-fit command line of candidate `name` (its stage `stage`, the last by default) under
+    the protocol of `args`."""
+    run, extra = stage_runs(name, args)[stage]
+    return ["lens-fit", "--config", args.config, "--data_dir", args.data_dir, "--out", str(run),
+            "--train_examples", str(args.train_examples), "--fine_tune_epochs", "0",
             "--seed", str(args.seed), "--xla", *extra]
 
 
@@ -68,26 +89,30 @@ def epochs_in(run: Path) -> int:
         return 0
 
 
-def train_images(name: str, args) -> int:
-    """How many images one epoch of candidate `name` trains on: the first --train_examples,
-    less the positives its cut (run.json's `min_train_m_high`) leaves out
-    (`training.data.label_counts`)."""
+def train_images(name: str, args, run: Path | None = None) -> int:
+    """How many images one epoch of candidate `name` (of its stage in `run`, the last by default)
+    trains on: the first --train_examples, less the positives its cut (run.json's
+    `min_train_m_high`) leaves out (`training.data.label_counts`)."""
     from training import data
 
-    cut = json.loads((args.out / name / "run" / "run.json").read_text())["args"].get("min_train_m_high")
+    run = run or args.out / name / "run"
+    cut = json.loads((run / "run.json").read_text())["args"].get("min_train_m_high")
     return int(data.label_counts(args.config, args.data_dir, f"train[:{args.train_examples}]", cut).sum())
 
 
 def fit_timed(name: str, args) -> None:
-    """Runs the candidate's lens-fit and writes speed.json: its images/s over the epochs this call
-    ran, wall time with start-up and validation included (the same for every candidate)."""
-    run = args.out / name / "run"
-    before, start = epochs_in(run), time.monotonic()
-    if subprocess.run(as_module(fit_args(name, args))).returncode:
-        sys.exit(f"recipe_search: lens-fit failed for candidate {name}")
-    epochs = epochs_in(run) - before
+    """Runs the candidate's lens-fit (each stage in turn) and writes speed.json: its images/s over
+    the epochs this call ran, wall time with start-up and validation included (the same for every
+    candidate)."""
+    images, epochs, start = 0, 0, time.monotonic()
+    for i, (run, _) in enumerate(stage_runs(name, args)):
+        before = epochs_in(run)
+        if subprocess.run(as_module(fit_args(name, args, i))).returncode:
+            sys.exit(f"recipe_search: lens-fit failed for candidate {name} ({run.name})")
+        epochs += epochs_in(run) - before
+        images += (epochs_in(run) - before) * train_images(name, args, run)
     if epochs:
-        rate = epochs * train_images(name, args) / (time.monotonic() - start)
+        rate = images / (time.monotonic() - start)
         (args.out / name / "speed.json").write_text(json.dumps({"images_per_s": rate, "epochs_timed": epochs}))
 
 
@@ -145,7 +170,9 @@ def main(argv=None):
             if summary(name, args.out):
                 print(f"{name}: done", flush=True)
                 continue
-            print(f"{name}: {CANDIDATES[name][1]}\n  " + " ".join(fit_args(name, args)), flush=True)
+            print(f"{name}: {CANDIDATES[name][1]}", flush=True)
+            for i in range(len(stage_runs(name, args))):
+                print("  " + " ".join(fit_args(name, args, i)), flush=True)
             fit_timed(name, args)
             if subprocess.run(as_module(evaluate_args(name, args))).returncode:
                 sys.exit(f"recipe_search: lens-evaluate failed for candidate {name}")

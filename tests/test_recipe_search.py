@@ -41,3 +41,17 @@ def test_two_candidates_train_on_the_same_images_and_rank_on_validation(tiny_dat
     recipe_search.main(argv)
     again = capsys.readouterr().out
     assert "paper: done" in again and "cut_1e9: done" in again and "lens-fit" not in again
+
+
+def test_a_curriculum_is_a_chain_of_runs_each_from_the_best_network_before(tiny_data_dir, tmp_path, capsys):
+    out = tmp_path / "search"
+    recipe_search.main(["--config", TINY_CONFIG, "--data_dir", tiny_data_dir, "--out", str(out),
+                        "--train_examples", "12", "--epochs", "5", "--candidates", "curriculum"])
+    runs = [json.loads((out / "curriculum" / f / "run.json").read_text()) for f in ("stage0", "stage1", "run")]
+    # the cut falls 1e10, 3e9, 1e9 over 1 + 1 + 3 of the 5 epochs; each stage starts from the one before
+    assert [(r["args"]["min_train_m_high"], r["args"]["epochs"]) for r in runs] == [(1e10, 1), (3e9, 1), (1e9, 3)]
+    assert [r["args"]["init_model"] for r in runs] == [
+        None, str(out / "curriculum" / "stage0" / "model.keras"), str(out / "curriculum" / "stage1" / "model.keras")]
+    assert all(r["status"] == "finished" for r in runs)
+    assert json.loads((out / "curriculum" / "speed.json").read_text())["epochs_timed"] == 5
+    assert json.loads((out / "curriculum" / "eval" / "metrics.json").read_text())["split"] == "validation"
