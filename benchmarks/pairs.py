@@ -10,7 +10,10 @@ not say. Both arms here hold the same N substructure images (seeds 4e9 + odd k, 
 seeds 4e9 + even k for `independent`, the twins for `paired`. Both train alike (d4, Adam 1e-3,
 batch 64, XLA, the same order) and are judged on the stored validation split.
 
-    python benchmarks/pairs.py --data_dir /work/data --config nsub_p01 --pairs 16000 --epochs 8
+    python benchmarks/pairs.py --data_dir /work/data --config nsub_p01 --pairs 16000 --epochs 8 [--min_m_high 1e9]
+
+`--min_m_high M`: the substructure images are the first `--pairs` odd seeds with m_high >= M (the
+cut of `lens-fit --min_train_m_high`); the macro-only images do not change.
 """
 from __future__ import annotations
 
@@ -59,9 +62,23 @@ def _job(job):
     return substructure_and_twin(config_name, seed) if kind == "sub" else macro_only(config_name, seed)
 
 
-def make_images(config_name: str, pairs: int, workers: int) -> dict:
+def substructure_seeds(config_name: str, pairs: int, min_m_high: float | None = None) -> list[int]:
+    """The first `pairs` odd seeds from FIRST_SEED whose m_high is >= min_m_high (every one for None)."""
+    from lens_tfds.config import get_config
+    from lens_tfds.example import m_high_from_seed
+
+    config, seeds, k = get_config(config_name), [], 0
+    while len(seeds) < pairs:
+        seed = FIRST_SEED + 2 * k + 1
+        if min_m_high is None or m_high_from_seed(config, seed) >= min_m_high:
+            seeds.append(seed)
+        k += 1
+    return seeds
+
+
+def make_images(config_name: str, pairs: int, workers: int, min_m_high: float | None = None) -> dict:
     """Returns {"sub", "twin", "independent"}: (pairs, 79, 79, 1) float32 each."""
-    jobs = [("sub", config_name, FIRST_SEED + 2 * k + 1) for k in range(pairs)]
+    jobs = [("sub", config_name, seed) for seed in substructure_seeds(config_name, pairs, min_m_high)]
     jobs += [("macro", config_name, FIRST_SEED + 2 * k) for k in range(pairs)]
     out, t0 = [], time.time()
     with multiprocessing.get_context("forkserver").Pool(workers) as pool:
@@ -95,6 +112,7 @@ def main(argv=None) -> int:
     p.add_argument("--epochs", type=int, default=8)
     p.add_argument("--workers", type=int, default=os.cpu_count())
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--min_m_high", type=float, default=None, help="substructure images with m_high >= M only")
     p.add_argument("--out", default=None, help="write the figures as JSON here")
     args = p.parse_args(argv)
 
@@ -105,7 +123,7 @@ def main(argv=None) -> int:
         want = generate_from_seed(get_config(args.config), seed)["image"][..., 0]
         assert np.array_equal(substructure_and_twin(args.config, seed)[0], want), seed
     t0 = time.time()
-    images = make_images(args.config, args.pairs, args.workers)
+    images = make_images(args.config, args.pairs, args.workers, args.min_m_high)
     print(f"made {3 * args.pairs} images in {time.time() - t0:.0f} s", flush=True)
 
     import keras
