@@ -71,6 +71,39 @@ def test_fine_tune_stopping_resumes_from_history(model):
     assert model.stop_training
 
 
+def test_fine_tune_start_is_one_past_the_first_epoch_ending_the_patience():
+    val = dict(enumerate([0.50, 0.55, 0.54, 0.54, 0.56, 0.55, 0.55, 0.55, 0.60]))
+    assert cb.fine_tune_start(val, 9, None) == 9
+    assert cb.fine_tune_start(val, 9, 2) == 4  # best at 1; epochs 2 and 3 no better
+    assert cb.fine_tune_start(val, 9, 3) == 8  # best at 4; epochs 5, 6, 7 no better
+    assert cb.fine_tune_start(val, 9, 4) == 9
+    assert cb.fine_tune_start({0: 0.5, 1: 0.4}, 9, 2) == 9  # not decided yet: the full phase
+
+
+def test_a_stopped_first_phase_fine_tunes_for_its_epochs_then_stops(model, capsys):
+    """epochs 10, stop_patience 2, fine_tune_epochs 3: the first phase stops after epoch 3, the rate
+    falls from epoch 4, and the fit stops after epoch 6 (3 fine-tuning epochs) however val moves."""
+    schedule = attach(cb.PaperSchedule(10, 1e-3, 1e-4, stop_patience=2), model)
+    stop = attach(cb.FineTuneEarlyStopping(10, patience=5, stop_patience=2, fine_tune_epochs=3), model)
+    model.stop_training = False
+    rates, vals = [], [0.5, 0.6, 0.55, 0.58, 0.61, 0.62, 0.63, 0.64]
+    for epoch, val in enumerate(vals):
+        schedule.on_epoch_begin(epoch)
+        logs = {"val_accuracy": val}
+        schedule.on_epoch_end(epoch, logs)
+        stop.on_epoch_end(epoch, logs)
+        rates.append(logs["learning_rate"])
+        if model.stop_training:
+            break
+    assert epoch == 6
+    np.testing.assert_allclose(rates, [1e-3] * 4 + [1e-4] * 3, rtol=1e-6)
+    assert "fine-tuning from epoch 4" in capsys.readouterr().out
+    # a resume at epoch 5 knows from the history that fine-tuning began at 4
+    history = [{"epoch": e, "val_accuracy": v} for e, v in enumerate(vals[:5])]
+    resumed = attach(cb.PaperSchedule(10, 1e-3, 1e-4, stop_patience=2, history=history), model)
+    assert resumed.rate(5) == 1e-4 and resumed.rate(3) == 1e-3
+
+
 def test_input_images_are_written_to_tensorboard_scaled_to_unit_range(tmp_path, model):
     images = np.random.default_rng(0).normal(5.0, 2.0, size=(3, 8, 8, 1)).astype("float32")
     attach(cb.InputImages(str(tmp_path / "images"), {"train": images}), model).on_train_begin()

@@ -604,3 +604,18 @@ def test_init_model_starts_from_a_saved_network_of_the_same_layers(data_dir, tmp
     err = run_main_expecting_error(fit_argv(data_dir, tmp_path / "none", "--init_model", str(tmp_path / "x.keras")),
                                    capsys)
     assert "--init_model" in err and "no such file" in err and not (tmp_path / "none").exists()
+
+
+def test_stop_patience_ends_the_first_phase_early_and_fine_tunes_from_there(data_dir, tmp_path):
+    from training.callbacks import fine_tune_start
+
+    out = tmp_path / "run"
+    argv = fit_argv(data_dir, out, "--epochs", "6", "--fine_tune_epochs", "1", "--patience", "3",
+                    "--stop_patience", "1")
+    state = fit.train(fit.make_parser().parse_args(argv))
+    assert state["args"]["stop_patience"] == 1
+    rows = read_rows(out / "metrics.csv")
+    val = {int(r["epoch"]): float(r["val_accuracy"]) for r in rows}
+    start = fine_tune_start(val, 6, 1)
+    assert start < 6  # 16 validation images: the accuracy stalls within 6 epochs
+    assert [float(r["learning_rate"]) for r in rows] == pytest.approx([1e-3] * start + [1e-4])

@@ -32,7 +32,7 @@ BACKUP_DIR = "backup"
 # cpu_replicas may change between attempts (moved data, another machine).
 RUN_KEYS = ("config", "model", "epochs", "fine_tune_epochs", "patience", "batch_size", "seed",
             "learning_rate", "fine_tune_learning_rate", "augment", "train_examples", "stream",
-            "examples_per_epoch", "min_train_m_high", "init_model")
+            "examples_per_epoch", "min_train_m_high", "init_model", "stop_patience")
 
 
 def make_parser() -> argparse.ArgumentParser:
@@ -50,6 +50,9 @@ def make_parser() -> argparse.ArgumentParser:
                    help="at most this many more epochs at --fine_tune_learning_rate")
     p.add_argument("--patience", type=positive_int, default=5,
                    help="fine-tuning stops after this many epochs without a better val accuracy")
+    p.add_argument("--stop_patience", type=positive_int, default=None, metavar="P",
+                   help="end the --learning_rate epochs early, once P of them bring no better val "
+                        "accuracy, and fine-tune from there (default: all --epochs, the paper's)")
     p.add_argument("--learning_rate", type=positive_float, default=1e-3)
     p.add_argument("--fine_tune_learning_rate", type=positive_float, default=1e-4)
     p.add_argument("--batch_size", type=positive_int, default=64, help="batch size per replica")
@@ -166,9 +169,11 @@ def make_callbacks(args, out: str, resume_epoch: int, history: list[dict], sampl
     from training import callbacks as cb
 
     previous = [r["val_accuracy"] for r in history if r["epoch"] < resume_epoch and "val_accuracy" in r]
-    schedule = cb.PaperSchedule(args.epochs, args.learning_rate, args.fine_tune_learning_rate)
-    stopping = cb.FineTuneEarlyStopping(
-        args.epochs, args.patience, [r for r in history if r["epoch"] < resume_epoch])
+    before = [r for r in history if r["epoch"] < resume_epoch]
+    schedule = cb.PaperSchedule(args.epochs, args.learning_rate, args.fine_tune_learning_rate,
+                                args.stop_patience, before)
+    stopping = cb.FineTuneEarlyStopping(args.epochs, args.patience, before, args.stop_patience,
+                                        args.fine_tune_epochs)
     if not chief:
         return [schedule, stopping]
     return [
