@@ -15,6 +15,8 @@ skipped when done:
 With --carry DIR (e.g. training/progress) each unfinished fit's resume state is copied into
 DIR/<config> after each epoch, and put back into a WORK that has no run of that config: commit DIR
 to go on with a fit on another machine (the build is remade there, example for example).
+A network of RECIPES (e.g. `--configs nsub_p01_best`: nsub_p01 trained with its recipe's lens-fit
+arguments) takes the same steps under its own name; its build is its config's.
 Then the comparison figures in WORK/figures, and there paper_statements.md: the paper's statements
 judged on the evaluations (scripts/paper_statements.py). Before each step it prints what is done, what is
 left and the expected time of the rest, from the step times measured in WORK/timings.json (or,
@@ -43,6 +45,10 @@ PAPER_CONFIGS = ["single_p01", "single_p10", "single_p33", "nsub_p01", "nsub_p10
                  "fsub_p01", "fsub_p10", "fsub_p33", "single_p10_l005", "single_p10_l010",
                  "anywhere_p01"]
 CONFIGS = PAPER_CONFIGS + ["nsub_p01_dim"]
+# Networks beyond the paper's recipe: name -> (the config it trains on, the lens-fit arguments of its
+# recipe). Its build is its config's; its run, evaluation and shipped folder are the name's.
+RECIPES = {"nsub_p01_best": ("nsub_p01", {"min_train_m_high": 1e9})}  # docs/experiments/recipe_search.md
+NETWORKS = CONFIGS + list(RECIPES)
 VERSION = str(Builder.VERSION)  # a build, fit or evaluation of another builder version is not done
 TRAIN_EXAMPLES = 80_000
 SCHEDULE = (100, 30)  # lens-fit's default schedule, the paper's: 100 epochs + up to 30
@@ -64,6 +70,17 @@ FIGURES = {
        for p in ("01", "10", "33")},
     "brightness": (["nsub_p01", "nsub_p01_dim"], ["amp 1 per pixel", "amp 1 per arcsec^2"]),
 }
+
+
+def config_of(network: str) -> str:
+    """Returns the config a network of the study trains on (a config's own network: itself)."""
+    return RECIPES[network][0] if network in RECIPES else network
+
+
+def recipe_args(network: str) -> list[str]:
+    """Returns the lens-fit arguments of a network's recipe (none for the paper's)."""
+    recipe = RECIPES[network][1] if network in RECIPES else {}
+    return [a for k, v in recipe.items() for a in (f"--{k}", f"{v:g}" if isinstance(v, float) else str(v))]
 
 
 def evaluated_on(metrics: Path) -> str | None:
@@ -88,7 +105,8 @@ class Study:
         self._first_epoch = {}  # (config, fit start) -> (epochs, metrics.csv time) when first seen
 
     def build_done(self, config: str) -> bool:
-        info = self.data / "substructure" / config / VERSION / "dataset_info.json"
+        """True when the data of `config` (or of the network's config) is built at full size."""
+        info = self.data / "substructure" / config_of(config) / VERSION / "dataset_info.json"
         try:
             splits = {s["name"]: sum(int(n) for n in s.get("shardLengths", []))
                       for s in json.loads(info.read_text())["splits"]}
@@ -105,23 +123,32 @@ class Study:
     def _run_record(self, config: str) -> dict:
         return run_record(self.run(config))
 
-    def _schedule_of(self, record: dict) -> tuple[int, int] | None:
-        """Returns (epochs, fine-tune epochs) of a run.json record when they are not the study's,
-        else None (also for a record without arguments)."""
+    def _other(self, record: dict, network: str) -> str | None:
+        """Returns what makes a run.json record another run than the study's network (a schedule,
+        epochs and fine-tune epochs, that is not the study's, or another recipe), else None (also
+        for a record without arguments)."""
         args = record.get("args")
         if not args:
             return None
         recorded = (args.get("epochs"), args.get("fine_tune_epochs"))
-        return None if recorded == self.schedule else recorded
+        if recorded != self.schedule:
+            return (f"a run of {recorded[0]} + {recorded[1]} epochs, not the study's "
+                    f"{self.schedule[0]} + {self.schedule[1]}")
+        recipe = RECIPES[network][1] if network in RECIPES else {"min_train_m_high": None}
+        other = {k: args.get(k) for k, v in recipe.items() if args.get(k) != v}
+        if other:
+            shown = ", ".join(f"{k}={v}" for k, v in other.items())
+            return f"a run with {shown}, not the recipe of {network} ({' '.join(recipe_args(network)) or 'the paper'})"
+        return None
 
-    def other_schedule(self, config: str) -> tuple[int, int] | None:
-        """Returns (epochs, fine-tune epochs) of the run in WORK/runs/<config> when they are not
-        the study's (lens-fit would refuse to resume it), else None."""
-        return self._schedule_of(self._run_record(config))
+    def other_run(self, config: str) -> str | None:
+        """Returns what makes the run in WORK/runs/<config> another run than the study's network
+        (lens-fit would refuse to resume it), else None."""
+        return self._other(self._run_record(config), config)
 
     def fit_done(self, config: str) -> bool:
         record = self._run_record(config)
-        return (record.get("status") == "finished" and not self.other_schedule(config)
+        return (record.get("status") == "finished" and not self.other_run(config)
                 and record.get("data_version") == VERSION)
 
     def shipped_done(self, config: str) -> bool:
@@ -134,7 +161,7 @@ class Study:
         shipped = self.shipped / config
         record = run_record(shipped)
         if not (record.get("status") == "finished" and record.get("args") is not None
-                and self._schedule_of(record) is None and evaluated_on(shipped / "metrics.json") == VERSION):
+                and self._other(record, config) is None and evaluated_on(shipped / "metrics.json") == VERSION):
             return False
         try:
             return (self.run(config) / "run.json").read_bytes() == (shipped / "run.json").read_bytes()
@@ -281,9 +308,9 @@ class Study:
         for c in configs:
             if self.shipped_done(c):
                 continue  # nothing of it is left, not even its build
-            if not self.build_done(c):
+            if not self.build_done(c) and config_of(c) not in {config_of(s[0]) for s in steps if s[1] == "build"}:
                 steps.append((c, "build", t["build"]))
-            if self.other_schedule(c):
+            if self.other_run(c):
                 continue  # its network is not the study's: neither resumed nor evaluated
             if not self.fit_done(c):
                 steps.append((c, "fit", max(fit_epochs - self.epochs_done(c), 1) * t["epoch"]))
@@ -331,7 +358,7 @@ def report(study: Study, configs: list[str]) -> list[tuple[str, str, float]]:
             print(f"  {c:<16} done: shipped in {study.shipped / c}")
             continue
         marks = []
-        other = study.other_schedule(c)
+        other = study.other_run(c)
         for step in study.steps():
             if step != "build" and other:
                 marks.append(f"{step} blocked")
@@ -343,9 +370,7 @@ def report(study: Study, configs: list[str]) -> list[tuple[str, str, float]]:
                 marks.append(f"{step} left")
         if other:
             blocked.append(c)
-            marks.append(f"{study.run(c)} holds a run of {other[0]} + {other[1]} epochs, not the "
-                         f"study's {study.schedule[0]} + {study.schedule[1]}: move it away to train "
-                         "this config")
+            marks.append(f"{study.run(c)} holds {other}: move it away to train this network")
         print(f"  {c:<16} " + ", ".join(marks))
     total = sum(s for _, _, s in left)
     if left:
@@ -354,7 +379,7 @@ def report(study: Study, configs: list[str]) -> list[tuple[str, str, float]]:
                  else f"fine-tuning taken as its {epochs:.0f} epochs at most")
         print(f"  {len(left)} step(s) left, about {hours(total)} ({basis})", flush=True)
     elif blocked:
-        print(f"  nothing runs; blocked by runs of another schedule: {', '.join(blocked)}", flush=True)
+        print(f"  nothing runs; blocked by runs of another schedule or recipe: {', '.join(blocked)}", flush=True)
     else:
         print("  everything is done", flush=True)
     return left
@@ -390,7 +415,9 @@ def run_logged(cmd: list[str], log: Path, progress=None, every: float = 60.0) ->
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("work", type=Path)
-    p.add_argument("--configs", nargs="+", default=CONFIGS, choices=CONFIGS)
+    p.add_argument("--configs", nargs="+", default=CONFIGS, choices=NETWORKS, metavar="NETWORK",
+                   help="configs (each trains its own network) or networks of RECIPES: "
+                        + ", ".join(f"{n} ({RECIPES[n][0]} with {' '.join(recipe_args(n))})" for n in RECIPES))
     p.add_argument("--status", action="store_true", help="print what is done and left, and exit")
     p.add_argument("--build_workers", type=int, default=2)
     p.add_argument("--fit_args", default="", help="extra lens-fit arguments, e.g. '--cpu_replicas 2'")
@@ -424,15 +451,15 @@ def main(argv=None) -> int:
         print(f"== {config}: {step} ({time.strftime('%H:%M:%S')})", flush=True)
         start = time.time()
         if step == "build":
-            run_logged(["tfds", "build", "lens_tfds/substructure", "--config", config,
+            run_logged(["tfds", "build", "lens_tfds/substructure", "--config", config_of(config),
                         "--data_dir", str(study.data), "--beam_pipeline_options=runner=FnApiRunner,"
                         f"direct_running_mode=multi_processing,direct_num_workers={args.build_workers}"],
-                       logs / f"build_{config}.log")
+                       logs / f"build_{config_of(config)}.log")
         elif step == "fit":
             # While it runs too, so that a fit stopped with its session is timed and kept.
             progress = functools.partial(study.fit_progress, config, study.epochs_done(config), start)
-            run_logged(["lens-fit", "--config", config, "--data_dir", str(study.data),
-                        "--out", str(study.run(config)), *shlex.split(args.fit_args)],
+            run_logged(["lens-fit", "--config", config_of(config), "--data_dir", str(study.data),
+                        "--out", str(study.run(config)), *recipe_args(config), *shlex.split(args.fit_args)],
                        logs / f"fit_{config}.log", progress=progress)
             progress()
             step = None
@@ -452,7 +479,7 @@ def main(argv=None) -> int:
     for name, (configs, labels) in FIGURES.items():
         figure = args.work / "figures" / f"{name}.png"
         files = [study.metrics(c) for c in configs]
-        if any(study.other_schedule(c) for c in configs):
+        if any(study.other_run(c) for c in configs):
             continue  # a panel of one schedule only
         if all(f.is_file() for f in files) and not (
                 figure.is_file() and figure.stat().st_mtime >= max(f.stat().st_mtime for f in files)):

@@ -125,13 +125,14 @@ def test_a_run_of_another_schedule_is_reported_and_left_alone(tmp_path, capsys):
     (run / "run.json").write_text(json.dumps({"status": "finished", "data_version": reproduce.VERSION,
                                               "args": {"epochs": 25, "fine_tune_epochs": 5}}))
     study = reproduce.Study(tmp_path)
-    assert study.other_schedule("nsub_p01") == (25, 5) and study.other_schedule("anywhere_p01") is None
+    assert study.other_run("nsub_p01") == "a run of 25 + 5 epochs, not the study's 100 + 30"
+    assert study.other_run("anywhere_p01") is None
     assert not study.fit_done("nsub_p01") and study.left(["nsub_p01", "anywhere_p01"]) == []
     cmd = [tmp_path, "--configs", "nsub_p01", "anywhere_p01"]
     out = reproduce_main(capsys, *cmd)
     assert "nsub_p01         build done, fit blocked, evaluate blocked" in out
     assert "holds a run of 25 + 5 epochs, not the study's 100 + 30" in out
-    assert "blocked by runs of another schedule: nsub_p01" in out
+    assert "blocked by runs of another schedule or recipe: nsub_p01" in out
     assert "$ " not in out  # nothing ran: no fit refused by lens-fit, no mixed figure
     assert not (tmp_path / "figures" / "null_test.png").exists()
     # The same run is the study's when the study asks for its schedule.
@@ -140,6 +141,36 @@ def test_a_run_of_another_schedule_is_reported_and_left_alone(tmp_path, capsys):
     # --fit_args takes a value that starts with "--" as its own next argument, as a shell gives it.
     out = reproduce_main(capsys, *cmd, "--status", "--fit_args", "--epochs 25 --fine_tune_epochs 5 --xla")
     assert "nsub_p01         build done, fit done, evaluate done" in out
+
+
+def test_a_recipe_network_trains_on_its_config_with_its_recipe(tmp_path, capsys, monkeypatch):
+    """nsub_p01_best: nsub_p01's build (made once), its own run with its recipe's lens-fit arguments;
+    a run without the recipe is another network, and so is a config's run with it."""
+    study = reproduce.Study(tmp_path)
+    assert [(c, s) for c, s, _ in study.left(["nsub_p01", "nsub_p01_best"])] == [
+        ("nsub_p01", "build"), ("nsub_p01", "fit"), ("nsub_p01", "evaluate"),
+        ("nsub_p01_best", "fit"), ("nsub_p01_best", "evaluate")]
+    fake_done(tmp_path, "nsub_p01")
+    ran = []
+    monkeypatch.setattr(reproduce, "run_logged", lambda cmd, log, progress=None, every=60.0: ran.append(cmd))
+    reproduce_main(capsys, tmp_path, "--configs", "nsub_p01_best", "--fit_args", "--xla")
+    assert ran[0] == ["lens-fit", "--config", "nsub_p01", "--data_dir", str(tmp_path / "data"), "--out",
+                      str(tmp_path / "runs" / "nsub_p01_best"), "--min_train_m_high", "1e+09", "--xla"]
+    assert ran[1][:3] == ["lens-evaluate", "--model_dir", str(tmp_path / "runs" / "nsub_p01_best")]
+
+    args = {"epochs": reproduce.SCHEDULE[0], "fine_tune_epochs": reproduce.SCHEDULE[1]}
+    best = tmp_path / "runs" / "nsub_p01_best"
+    best.mkdir(parents=True)
+    (best / "run.json").write_text(json.dumps({"status": "finished", "data_version": reproduce.VERSION,
+                                               "args": {**args, "min_train_m_high": None}}))
+    assert study.other_run("nsub_p01_best") == ("a run with min_train_m_high=None, not the recipe of "
+                                                "nsub_p01_best (--min_train_m_high 1e+09)")
+    (best / "run.json").write_text(json.dumps({"status": "finished", "data_version": reproduce.VERSION,
+                                               "args": {**args, "min_train_m_high": 1e9}}))
+    assert study.other_run("nsub_p01_best") is None and study.fit_done("nsub_p01_best")
+    (tmp_path / "runs" / "nsub_p01" / "run.json").write_text((best / "run.json").read_text())
+    assert study.other_run("nsub_p01") == ("a run with min_train_m_high=1000000000.0, not the recipe "
+                                           "of nsub_p01 (the paper)")
 
 
 def test_with_ship_a_network_is_shipped_once_its_run_is_done(tmp_path, capsys):
