@@ -1,5 +1,7 @@
 """The network shipped in the package: present, complete, and used by the tools out of the box."""
 import json
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -7,6 +9,9 @@ import tensorflow_datasets as tfds
 
 import lens_tfds
 from training import evaluate, metrics, predict, runs
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
+from reproduce import config_of  # noqa: E402  (a network beyond the paper's recipe trains on a config)
 
 
 @pytest.fixture(scope="module")
@@ -30,12 +35,12 @@ def test_shipped_run_is_the_papers_network_with_its_temperature(shipped):
 @pytest.mark.parametrize("name", runs.shipped_networks())
 def test_every_shipped_network_is_its_configs_complete_and_small(name):
     run = runs.shipped_dir(name)
-    assert runs.run_config(run) == name
+    assert runs.run_config(run) == config_of(name)
     assert (run / runs.MODEL_FILE).stat().st_size < 1_000_000
     calibration = json.loads((run / "calibration.json").read_text())
     assert calibration["model_sha256"] == runs.model_digest(run)
     written = json.loads((run / "metrics.json").read_text())
-    assert written["config"] == name and written["split"] == "test" and written["n"] == 10_000
+    assert written["config"] == config_of(name) and written["split"] == "test" and written["n"] == 10_000
 
 
 def test_lens_predict_without_model_dir_uses_the_shipped_network(shipped, tmp_path, capsys):
