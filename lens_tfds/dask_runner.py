@@ -19,6 +19,9 @@ transform reads (the leaves), without bringing their elements back to the client
 inputs (small aggregates in a TFDS build) are held by the client to the end; a bag read by several
 transforms as their main input is freed by the scheduler once they are done (TFDS's serialized
 examples and its shards grouped by key: held to the end, they were two copies of the split).
+Unless the pipeline options set `dask_npartitions` or `dask_partition_size`, every bag has
+PARTITIONS_PER_THREAD partitions per worker thread of the cluster, so the number of tasks grows
+with the cluster, not with the dataset.
 
 Beam 2.78 does not resolve `runner=DaskRunner` either (the name is missing from
 `StandardOptions.KNOWN_RUNNER_NAMES`): the builder runs its pipelines inside
@@ -38,6 +41,11 @@ BEAM_DASK_RUNNER = "apache_beam.runners.dask.dask_runner.DaskRunner"
 RUNNER_NAMES = {"dask", "daskrunner", BEAM_DASK_RUNNER.lower()}
 QUALIFIED_NAME = f"{__name__}.DaskRunner"
 _SIDE = 2  # a side input counts as two readers: its bag is persisted whoever else reads it
+# Bag partitions per worker thread when neither `dask_npartitions` nor `dask_partition_size` is
+# given. Beam's default, 128 elements each, gave a full-size split 625 partitions, and each of
+# TFDS's GroupByKeys a tasks shuffle of tens of thousands of tasks, whose specs filled the workers'
+# memory (docs/BENCHMARKS.md, "Full size").
+PARTITIONS_PER_THREAD = 4
 
 
 def _nothing(partition) -> list:
@@ -109,8 +117,14 @@ def _runner_class():
     class DaskRunner(beam_dask.DaskRunner):
         """Beam's DaskRunner: computes every leaf, and each bag read more than once only once."""
 
-        def to_dask_bag_visitor(self, *args, **kwargs) -> PipelineVisitor:
-            return Visitor(beam_dask.DaskRunner.to_dask_bag_visitor(*args, **kwargs), self._persisted)
+        def to_dask_bag_visitor(self, bag_kwargs=None, lazy_side_inputs: bool = False) -> PipelineVisitor:
+            if not bag_kwargs:  # neither dask_npartitions nor dask_partition_size
+                from distributed import get_client
+
+                threads = sum(get_client().nthreads().values())
+                bag_kwargs = {"npartitions": PARTITIONS_PER_THREAD * max(threads, 1)}
+            inner = beam_dask.DaskRunner.to_dask_bag_visitor(bag_kwargs, lazy_side_inputs)
+            return Visitor(inner, self._persisted)
 
         def run_pipeline(self, pipeline, options):
             self._persisted = []

@@ -145,6 +145,39 @@ def test_a_bag_read_by_several_transforms_is_freed_once_they_are_done(cluster, t
     assert 0 < held < 2 ** 20, held  # the side input's few bytes; 40 MB if the client held `made`
 
 
+@pytest.mark.slow  # starts a Dask cluster
+def test_bags_have_partitions_per_worker_thread_unless_the_options_say(cluster, tmp_path):
+    """Each partition is one bundle: 3,000 elements on two one-thread workers are 8 bundles on ours
+    (24 on Beam's, 128 elements each), and `dask_npartitions` is kept."""
+
+    def bundles(runner, folder, *extra):
+        folder.mkdir()
+        options = PipelineOptions([f"--runner={runner}", f"--dask_client_address={cluster.address}", *extra])
+        with beam.Pipeline(options=options) as p:
+            _ = p | beam.Create(range(3000)) | beam.ParDo(_TouchPerBundle(str(folder)))
+        p.result.client.close()
+        return len(list(folder.iterdir()))
+
+    assert bundles(dask_runner.BEAM_DASK_RUNNER, tmp_path / "beams") == 24
+    assert bundles(dask_runner.QUALIFIED_NAME, tmp_path / "ours") == 2 * dask_runner.PARTITIONS_PER_THREAD
+    assert bundles(dask_runner.QUALIFIED_NAME, tmp_path / "asked", "--dask_npartitions=3") == 3
+
+
+class _TouchPerBundle(beam.DoFn):
+    """Leaves one file per bundle (a random name: bundles run at once on both workers)."""
+
+    def __init__(self, folder):
+        self.folder = folder
+
+    def start_bundle(self):
+        import uuid
+
+        (pathlib.Path(self.folder) / uuid.uuid4().hex).write_text("")
+
+    def process(self, x):
+        yield x
+
+
 def _megabyte(x):
     return bytes([x]) * 2 ** 20
 
