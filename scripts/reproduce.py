@@ -49,6 +49,7 @@ CONFIGS = PAPER_CONFIGS + ["nsub_p01_dim"]
 # recipe). Its build is its config's; its run, evaluation and shipped folder are the name's.
 RECIPES = {"nsub_p01_best": ("nsub_p01", {"min_train_m_high": 1e9})}  # docs/experiments/recipe_search.md
 NETWORKS = CONFIGS + list(RECIPES)
+PAPER_RECIPE = {"min_train_m_high": None}  # a config's own network: every positive
 VERSION = str(Builder.VERSION)  # a build, fit or evaluation of another builder version is not done
 TRAIN_EXAMPLES = 80_000
 SCHEDULE = (100, 30)  # lens-fit's default schedule, the paper's: 100 epochs + up to 30
@@ -77,10 +78,15 @@ def config_of(network: str) -> str:
     return RECIPES[network][0] if network in RECIPES else network
 
 
+def recipe(network: str) -> dict:
+    """Returns the lens-fit arguments (run.json's names and values) that make a network's recipe."""
+    return RECIPES[network][1] if network in RECIPES else PAPER_RECIPE
+
+
 def recipe_args(network: str) -> list[str]:
     """Returns the lens-fit arguments of a network's recipe (none for the paper's)."""
-    recipe = RECIPES[network][1] if network in RECIPES else {}
-    return [a for k, v in recipe.items() for a in (f"--{k}", f"{v:g}" if isinstance(v, float) else str(v))]
+    return [a for k, v in recipe(network).items() if v is not None
+            for a in (f"--{k}", f"{v:g}" if isinstance(v, float) else str(v))]
 
 
 def evaluated_on(metrics: Path) -> str | None:
@@ -134,8 +140,7 @@ class Study:
         if recorded != self.schedule:
             return (f"a run of {recorded[0]} + {recorded[1]} epochs, not the study's "
                     f"{self.schedule[0]} + {self.schedule[1]}")
-        recipe = RECIPES[network][1] if network in RECIPES else {"min_train_m_high": None}
-        other = {k: args.get(k) for k, v in recipe.items() if args.get(k) != v}
+        other = {k: args.get(k) for k, v in recipe(network).items() if args.get(k) != v}
         if other:
             shown = ", ".join(f"{k}={v}" for k, v in other.items())
             return f"a run with {shown}, not the recipe of {network} ({' '.join(recipe_args(network)) or 'the paper'})"
@@ -304,11 +309,12 @@ class Study:
         """Returns the steps not done as (config, step, expected seconds)."""
         t = self.timings()
         fit_epochs = self.schedule[0] + self.fine_tune_epochs()[0]
-        steps = []
+        steps, building = [], set()
         for c in configs:
             if self.shipped_done(c):
                 continue  # nothing of it is left, not even its build
-            if not self.build_done(c) and config_of(c) not in {config_of(s[0]) for s in steps if s[1] == "build"}:
+            if not self.build_done(c) and config_of(c) not in building:  # one build per config
+                building.add(config_of(c))
                 steps.append((c, "build", t["build"]))
             if self.other_run(c):
                 continue  # its network is not the study's: neither resumed nor evaluated
