@@ -37,6 +37,21 @@ def _mass(b) -> str:
     return f"{b['m_low']:.0e} - {b['m_high']:.0e}"
 
 
+def _fprs(metrics: dict) -> tuple[str, ...]:
+    """The FPR keys of metrics.json's tpr_at_fpr, in order (evaluations before the 20% entry have
+    1, 5 and 10% only)."""
+    rates = next((b["tpr_at_fpr"] for b in metrics["substructure_bins"] if b.get("tpr_at_fpr")), {})
+    return tuple(sorted(rates, key=float))
+
+
+def _rates(tpr, keys) -> str:
+    return " / ".join(_pct((tpr or {}).get(k)) for k in keys)
+
+
+def _rates_head(keys) -> str:
+    return "TPR % at FPR " + " / ".join(f"{100 * float(k):g}" for k in keys) + "%"
+
+
 def tables(metrics: dict) -> str:
     """The markdown block of one metrics.json."""
     mo = metrics["macro_only"]
@@ -52,12 +67,12 @@ def tables(metrics: dict) -> str:
         lines.append(f"Blind to {blind['n']} test images ({blind['macro_only']} macro-only, "
                      f"{blind['substructure']} with substructure): a whole dense layer off, one "
                      "constant p for all of them.")
-    lines += ["", "| m_high bin (M_sun) | n | accuracy % | 95% interval | TPR % at FPR 1 / 5 / 10% | "
+    keys = _fprs(metrics)
+    lines += ["", f"| m_high bin (M_sun) | n | accuracy % | 95% interval | {_rates_head(keys)} | "
               "AUC against macro-only |", "|---|---|---|---|---|---|"]
     aucs = metrics.get("roc_auc_by_bin") or [{}] * len(metrics["substructure_bins"])
     for b, a in zip(metrics["substructure_bins"], aucs):
-        tpr = b.get("tpr_at_fpr") or {}
-        rates = " / ".join(_pct(tpr.get(k)) for k in ("0.01", "0.05", "0.1"))
+        rates = _rates(b.get("tpr_at_fpr"), keys)
         auc = "-" if a.get("roc_auc") is None else f"{a['roc_auc']:.3f}"
         lines.append(f"| {_mass(b)} | {b['n']} | {_pct(b['accuracy'])} | "
                      f"{_interval(b['ci'])} | {rates} | {auc} |")
@@ -80,14 +95,14 @@ def tables(metrics: dict) -> str:
         if by_chi2:
             # The same images by the evidence that no smooth model explains: where it is ample and
             # the network still misses, the network, not the image, is the limit.
-            lines += ["", "| delta_chi2_marginal bin | n | network TPR % at FPR 1 / 5 / 10% |", "|---|---|---|"]
+            lines += ["", f"| delta_chi2_marginal bin | n | network {_rates_head(keys)} |", "|---|---|---|"]
             for b in by_chi2:
-                rates = " / ".join(_pct(b["tpr_at_fpr"].get(k)) for k in ("0.01", "0.05", "0.1"))
+                rates = _rates(b["tpr_at_fpr"], keys)
                 lines.append(f"| {b['low']:g} - {_high(b['high'])} | {b['n']} | {rates} |")
-    lines += ["", "| ideal-observer delta_chi2 bin | n | accuracy % | 95% interval | TPR % at FPR 1 / 5 / 10% |",
+    lines += ["", f"| ideal-observer delta_chi2 bin | n | accuracy % | 95% interval | {_rates_head(keys)} |",
               "|---|---|---|---|---|"]
     for b in metrics["delta_chi2_bins"]:
-        rates = " / ".join(_pct((b.get("tpr_at_fpr") or {}).get(k)) for k in ("0.01", "0.05", "0.1"))
+        rates = _rates(b.get("tpr_at_fpr"), keys)
         lines.append(f"| {b['low']:g} - {_high(b['high'])} | {b['n']} | {_pct(b['accuracy'])} | "
                      f"{_interval(b['ci'])} | {rates} |")
     return "\n".join(lines)

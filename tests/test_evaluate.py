@@ -85,11 +85,11 @@ def test_tpr_at_fpr_and_auc_per_bin_on_hand_made_scores():
     labels = np.r_[np.zeros(20), np.ones(9)].astype(int)
     m_high = np.r_[np.zeros(20), np.full(4, 2e8), np.full(5, 7e10)]
     s = metrics.summarize(p, labels, m_high, m_high)
-    assert s["fpr_thresholds"] == {"0.01": 0.95, "0.05": 0.9, "0.1": 0.85}
+    assert s["fpr_thresholds"] == {"0.01": 0.95, "0.05": 0.9, "0.1": 0.85, "0.2": 0.75}
     low, high = s["substructure_bins"][0], s["substructure_bins"][-1]
-    assert low["tpr_at_fpr"] == {"0.01": 0.25, "0.05": 0.25, "0.1": 0.5}
-    assert high["tpr_at_fpr"] == {"0.01": 0.8, "0.05": 0.8, "0.1": 1.0}
-    assert s["substructure_bins"][2]["tpr_at_fpr"] == {"0.01": None, "0.05": None, "0.1": None}
+    assert low["tpr_at_fpr"] == {"0.01": 0.25, "0.05": 0.25, "0.1": 0.5, "0.2": 0.5}
+    assert high["tpr_at_fpr"] == {"0.01": 0.8, "0.05": 0.8, "0.1": 1.0, "0.2": 1.0}
+    assert s["substructure_bins"][2]["tpr_at_fpr"] == {"0.01": None, "0.05": None, "0.1": None, "0.2": None}
     aucs = s["roc_auc_by_bin"]
     # (1-5)e8: 0.1 beats 2 negatives (and ties 1), 0.5 beats 10 (ties 1), 0.86 beats 18, 0.99 all 20.
     assert aucs[0]["n"] == 4 and aucs[0]["roc_auc"] == pytest.approx((2.5 + 10.5 + 18 + 20) / 80)

@@ -46,6 +46,12 @@ def test_the_limit_is_tabled_beside_the_network_per_mass_and_per_evidence_bin():
     assert "| 25 - inf | 3 | - / 33.3 / 100.0 |" in lines
     assert "| 0 - inf | 4 | 50.0 | 15.0 - 85.0 | 25.0 / 50.0 / - |" in lines
     assert not any(line.startswith("Blind to") for line in lines)  # an evaluation before the count
+    assert any("TPR % at FPR 1 / 5 / 10% |" in line for line in lines)  # before the 20% entry
+    rates["0.2"] = 1.0  # an evaluation with it shows it in every rate column
+    lines = results_tables.tables(metrics).splitlines()
+    assert "| 0 - 25 | 1 | 0.0 / 0.0 / 0.0 / - |" in lines
+    assert lines[2].startswith("| m_high bin (M_sun) | n | accuracy % | 95% interval | TPR % at FPR 1 / 5 / 10 / 20% |")
+    assert "| 1e+09 - 5e+09 | 4 | 50.0 | 15.0 - 85.0 | 0.0 / 50.0 / 75.0 / 100.0 | - |" in lines
     metrics["blind"] = {"n": 3, "macro_only": 1, "substructure": 2}
     assert ("Blind to 3 test images (1 macro-only, 2 with substructure): a whole dense layer off, "
             "one constant p for all of them.") in results_tables.tables(metrics).splitlines()

@@ -16,7 +16,8 @@ from scipy import stats
 MASS_EDGES = (1e8, 5e8, 1e9, 5e9, 1e10, 5e10, 1e11)  # M_sun, the paper's Fig. 4 bins
 DELTA_CHI2_EDGES = (0.0, 1.0, 4.0, 9.0, 25.0, 100.0, 400.0, math.inf)
 THRESHOLD = 0.5  # on p_substructure, as the paper (argmax of the softmax)
-FPRS = (0.01, 0.05, 0.1)  # false-positive rates on macro-only images for tpr_at_fpr
+FPRS = (0.01, 0.05, 0.1, 0.2)  # false-positive rates on macro-only images for tpr_at_fpr;
+# 0.2 is the paper's headline operating point (about 80% macro-only accuracy).
 Z_95 = 1.959963984540054  # two-sided 95% normal quantile
 
 
@@ -164,7 +165,7 @@ def summarize(p, labels, m_high, delta_chi2, threshold: float = THRESHOLD) -> di
     "substructure_outside_bins", "fpr_thresholds" {fpr: threshold}, "roc_auc_by_bin" [{m_low,
     m_high, n, roc_auc}], "delta_chi2_bins": [{low, high, accuracy, n, k, ci, tpr_at_fpr}]}.
     Bins hold substructure images only; macro-only images have m_high = delta_chi2 = 0 and are
-    reported apart. tpr_at_fpr {"0.01", "0.05", "0.1"}: the fraction of the bin above the
+    reported apart. tpr_at_fpr {"0.01", "0.05", "0.1", "0.2"}: the fraction of the bin above the
     threshold at which that fraction of macro-only images is called substructure.
     """
     p = np.asarray(p, dtype=np.float64)
