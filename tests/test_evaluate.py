@@ -207,6 +207,35 @@ def test_lens_evaluate_writes_metrics_schema_plots_and_calibration(data_dir, tmp
     assert "--compare is deprecated; use: lens-evaluate compare" in capsys.readouterr().err
 
 
+def test_lens_evaluate_with_tta_scores_the_mean_over_the_eight_views_with_its_own_temperature(
+        data_dir, tmp_path):
+    from training.symmetry import d4_orbit
+    run = tmp_path / "run"
+    model = _save_run(run, kernel_scale=0.05, seed=3)  # not invariant: each view gives its own p
+    out = tmp_path / "eval"
+    assert evaluate.main(["--model_dir", str(run), "--data_dir", data_dir, "--out", str(out),
+                          "--tta", "d4"]) == 0
+    written = json.loads((out / "metrics.json").read_text())
+    assert written["tta"] == "d4"
+    test = _load(data_dir, "test")
+    views = [model.predict(v, verbose=0)[:, 1] for v in d4_orbit(test["image"])]
+    assert np.ptp(views, axis=0).max() > 1e-3
+    expected = metrics.summarize(np.mean(views, axis=0), test["label"], test["m_high"], test["delta_chi2"])
+    assert written["roc_auc"] == pytest.approx(expected["roc_auc"])
+    assert written["fpr_thresholds"] == pytest.approx(expected["fpr_thresholds"])
+    # Its temperature is fitted on the averaged validation outputs and kept apart from the plain one.
+    assert (run / "calibration_d4.json").is_file() and not (run / "calibration.json").exists()
+    val = _load(data_dir, "validation")
+    from training import calibration
+    mean_probs = np.mean([model.predict(v, verbose=0) for v in d4_orbit(val["image"])], axis=0)
+    logits = calibration.logits_from_probs(mean_probs)
+    assert json.loads((run / "calibration_d4.json").read_text())["temperature"] == pytest.approx(
+        calibration.fit_temperature(logits, val["label"]), rel=1e-4)
+    assert evaluate.main(["--model_dir", str(run), "--data_dir", data_dir, "--out", str(tmp_path / "plain")]) == 0
+    assert json.loads((tmp_path / "plain" / "metrics.json").read_text())["tta"] == "none"
+    assert (run / "calibration.json").is_file()
+
+
 def test_lens_evaluate_counts_the_images_a_network_is_blind_to(data_dir, tmp_path):
     import keras
     import models

@@ -148,6 +148,43 @@ def test_lens_predict_applies_stored_temperature(run_dir, tmp_path, capsys):
     np.testing.assert_allclose(raw, _sigmoid([3.0, -2.0]), atol=1e-4)
 
 
+def test_lens_predict_tta_averages_the_eight_views_and_uses_their_own_temperature(run_dir, tmp_path, capsys):
+    import keras
+    inp = keras.Input((79, 79, 1))
+    dense = keras.layers.Dense(2, activation="softmax")
+    model = keras.Model(inp, dense(keras.layers.Flatten()(inp)))
+    kernel = np.zeros((79 * 79, 2), "float32")
+    kernel[0, 1] = 1.0  # logit = the top-left pixel: over the 8 views, each corner twice
+    dense.set_weights([kernel, np.zeros(2, "float32")])
+    run = tmp_path / "corner"
+    run.mkdir()
+    model.save(run / "model.keras")
+    image = np.zeros((1, 79, 79), np.float32)
+    image[0, 0, 0], image[0, 0, -1], image[0, -1, 0], image[0, -1, -1] = 2.0, -1.0, 0.5, 3.0
+    np.save(tmp_path / "x.npy", image)
+
+    def p(*args):
+        assert predict.main([*args, str(tmp_path / "x.npy")]) == 0
+        return float(capsys.readouterr().out.split("\t")[2])
+
+    assert p("--model_dir", str(run)) == pytest.approx(_sigmoid(2.0), abs=1e-6)
+    assert p("--model_dir", str(run), "--tta", "d4") == pytest.approx(
+        _sigmoid([2.0, -1.0, 0.5, 3.0]).mean(), abs=1e-6)
+    # The plain temperature is for the plain output only; --tta d4 reads calibration_d4.json.
+    digest = runs.model_digest(run)
+    calibration.write_calibration(run, 2.0, {}, 0.7, 0.6, model_sha256=digest)
+    assert p("--model_dir", str(run), "--tta", "d4") == pytest.approx(
+        _sigmoid([2.0, -1.0, 0.5, 3.0]).mean(), abs=1e-6)
+    calibration.write_calibration(run, 4.0, {}, 0.7, 0.6, model_sha256=digest, tta="d4")
+    assert (run / "calibration_d4.json").is_file()
+    mean = _sigmoid([2.0, -1.0, 0.5, 3.0]).mean()
+    assert p("--model_dir", str(run), "--tta", "d4") == pytest.approx(
+        _sigmoid(np.log(mean / (1 - mean)) / 4.0), abs=1e-6)
+    # An invariant network (the mean pixel) gives the same p either way.
+    np.save(tmp_path / "x.npy", np.random.default_rng(1).normal(size=(1, 79, 79)).astype(np.float32) + 0.3)
+    assert p("--model_dir", str(run_dir), "--tta", "d4") == pytest.approx(p("--model_dir", str(run_dir)), abs=1e-6)
+
+
 def test_shipped_network_is_used_when_present_and_its_absence_is_an_error(
         run_dir, tmp_path, capsys, monkeypatch):
     np.save(tmp_path / "x.npy", _const(1.0)[0])

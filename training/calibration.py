@@ -122,12 +122,18 @@ def calibration_report(probs, labels, temperature: float, n_bins: int = 10) -> d
     }
 
 
-def read_calibration(run_dir) -> dict | None:
-    """The parsed `RUN/calibration.json`, or None when the file is absent.
+def calibration_file(tta: str = "none") -> str:
+    """The file name of a run's temperature for outputs averaged as `tta` (training.symmetry):
+    the averaged probabilities are less confident, so they get a temperature of their own."""
+    return CALIBRATION_FILE if tta == "none" else f"calibration_{tta}.json"
+
+
+def read_calibration(run_dir, tta: str = "none") -> dict | None:
+    """The parsed `RUN/calibration.json` (`calibration_file(tta)`), or None when it is absent.
 
     Raises ValueError when the file exists but holds no positive finite "temperature".
     """
-    path = Path(run_dir) / CALIBRATION_FILE
+    path = Path(run_dir) / calibration_file(tta)
     if not path.is_file():
         return None
     try:
@@ -141,14 +147,14 @@ def read_calibration(run_dir) -> dict | None:
 
 
 def write_calibration(run_dir, temperature: float, fitted_on: dict, nll_before: float,
-                      nll_after: float, model_sha256: str | None = None) -> Path:
-    """Write `RUN/calibration.json` and return its path.
+                      nll_after: float, model_sha256: str | None = None, tta: str = "none") -> Path:
+    """Write `RUN/calibration.json` (`calibration_file(tta)`) and return its path.
 
     `fitted_on` says where T came from (e.g. {"config", "split", "n"}); the two NLLs are those of
     that split before and after scaling, so the file documents that the fit helped.
     `model_sha256` ties T to the model.keras it was fitted for (see `matches_model`).
     """
-    path = Path(run_dir) / CALIBRATION_FILE
+    path = Path(run_dir) / calibration_file(tta)
     record = {
         "temperature": float(temperature),
         "method": "temperature scaling of log softmax probabilities, minimising NLL",

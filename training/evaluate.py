@@ -12,8 +12,8 @@ the paper's panels compare noise levels. The old spelling `--compare` still work
 deprecation message, for one release.
 
 metrics.json: "config", "split", "data_version" (the builder version of the evaluated data, e.g.
-"2.0.0"), "model_dir", "trained_on", "threshold", "n", "accuracy",
-"roc_auc", "macro_only" {n, k, accuracy, ci}, "substructure_bins" [{m_low, m_high, n, k,
+"2.0.0"), "model_dir", "tta" ("none", or "d4": outputs averaged over 8 views), "trained_on",
+"threshold", "n", "accuracy", "roc_auc", "macro_only" {n, k, accuracy, ci}, "substructure_bins" [{m_low, m_high, n, k,
 accuracy, ci}], "substructure_outside_bins", "delta_chi2_bins" [{low, high, ...}] (the last
 "high" is the string "inf"), "calibration" (see calibration.calibration_report, plus
 "fitted_on"), "blind" {n, macro_only, substructure} (images to which the network is blind:
@@ -41,6 +41,7 @@ from training import calibration, runs
 from training.cli import positive_int
 from training.figures import plot_reliability, plot_sensitivity
 from training.metrics import DELTA_CHI2_EDGES, THRESHOLD, jsonable, limit_curve, rates_above, summarize
+from training.symmetry import TTA_CHOICES, averaged
 
 METRICS_FILE = "metrics.json"
 ACCURACY_PLOT = "accuracy.png"
@@ -54,8 +55,10 @@ class EvaluateError(Exception):
 
 # ---------------------------------------------------------------- data and network
 
-def predict_split(model, config: str, data_dir, split: str, batch_size: int = 256) -> dict:
-    """Softmax outputs and truth for every example of a split, in the dataset's stored order.
+def predict_split(model, config: str, data_dir, split: str, batch_size: int = 256,
+                  tta: str = "none") -> dict:
+    """Softmax outputs and truth for every example of a split, in the dataset's stored order;
+    with `tta` "d4" the outputs are means over each image's 8 views (`training.symmetry`).
 
     Returns {"probs": (N, 2), "label": (N,), "m_high": (N,), "delta_chi2": (N,), "seed": (N,),
     "blind": (N,) bool (`models.paper_cnn.blind_images`)} as numpy.
@@ -79,11 +82,16 @@ def predict_split(model, config: str, data_dir, split: str, batch_size: int = 25
     ds = ds.prefetch(tf.data.AUTOTUNE)
     from models.paper_cnn import blind_images, split_outputs, with_dense_units
     joint, names = with_dense_units(model)
+
+    def predict(images):
+        probs, units = split_outputs(joint.predict_on_batch(images), names)
+        return probs.astype(np.float64), blind_images(units, len(probs))
+
     out = {k: [] for k in ("probs", "blind", *_FEATURES[1:])}
     for batch in tfds.as_numpy(ds):
-        probs, units = split_outputs(joint.predict_on_batch(batch["image"]), names)
-        out["probs"].append(probs.astype(np.float64))
-        out["blind"].append(blind_images(units, len(probs)))
+        probs, blind = averaged(predict, batch["image"], tta)
+        out["probs"].append(probs)
+        out["blind"].append(blind)
         for k in _FEATURES[1:]:
             out[k].append(batch[k])
     if not out["label"]:
@@ -92,22 +100,23 @@ def predict_split(model, config: str, data_dir, split: str, batch_size: int = 25
 
 
 def ensure_temperature(run: Path, model, config: str, data_dir, batch_size: int,
-                       refit: bool = False) -> dict:
-    """The run's calibration info, fitting T on `config`'s validation split when needed.
+                       refit: bool = False, tta: str = "none") -> dict:
+    """The run's calibration info for outputs averaged as `tta`, fitting T on `config`'s
+    validation split when needed.
 
-    Reads `RUN/calibration.json`; if it is absent, fitted for another model.keras, or `refit`
-    is set, fits a temperature on the
+    Reads `RUN/calibration.json` (`calibration.calibration_file(tta)`); if it is absent, fitted
+    for another model.keras, or `refit` is set, fits a temperature on the
     validation split and writes the file (a read-only shipped folder only gets a warning).
     Returns the calibration dict (at least "temperature" and "fitted_on").
     """
     digest = runs.model_digest(run)
-    info = None if refit else calibration.read_calibration(run)
+    info = None if refit else calibration.read_calibration(run, tta)
     if info is not None and calibration.matches_model(info, digest):
         return info
     if info is not None:
-        print(f"lens-evaluate: {run / calibration.CALIBRATION_FILE} was fitted for another "
+        print(f"lens-evaluate: {run / calibration.calibration_file(tta)} was fitted for another "
               f"model.keras (retrained?); fitting it again", file=sys.stderr)
-    val = predict_split(model, config, data_dir, "validation", batch_size)
+    val = predict_split(model, config, data_dir, "validation", batch_size, tta)
     logits = calibration.logits_from_probs(val["probs"])
     temperature = calibration.fit_temperature(logits, val["label"])
     fitted_on = {"config": config, "split": "validation", "n": int(len(val["label"]))}
@@ -115,7 +124,7 @@ def ensure_temperature(run: Path, model, config: str, data_dir, batch_size: int,
     nll_after = calibration.negative_log_likelihood(logits, val["label"], temperature)
     try:
         path = calibration.write_calibration(run, temperature, fitted_on, nll_before, nll_after,
-                                             digest)
+                                             digest, tta)
         print(f"lens-evaluate: fitted T = {temperature:.4g} on {config} validation "
               f"(NLL {nll_before:.4f} -> {nll_after:.4f}); wrote {path}", file=sys.stderr)
     except OSError as err:
@@ -210,7 +219,7 @@ def network_on_limit(curve: dict, data: dict, split: str, thresholds: dict) -> d
 def evaluate_run(model_dir, config: str | None, data_dir, split: str, out=None,
                  threshold: float = THRESHOLD, batch_size: int = 256,
                  refit_calibration: bool = False, network: str | None = None,
-                 limit: int | None = None, limit_from=None) -> dict:
+                 limit: int | None = None, limit_from=None, tta: str = "none") -> dict:
     """Evaluate a run on a split; write metrics.json and the plots into `out`; return metrics.
 
     `model_dir` None means the shipped network `network` (default runs.DEFAULT_SHIPPED). `config`
@@ -218,7 +227,8 @@ def evaluate_run(model_dir, config: str | None, data_dir, split: str, out=None,
     `out` None means eval/<config>; the folder actually used is metrics["out"]. `limit` N adds
     the marginal ideal observer's limit curve on the first N substructure images (`marginal_limit`),
     `limit_from` the one of an earlier evaluation's metrics.json (`read_limit`); either way with
-    the network beside it (`network_on_limit`).
+    the network beside it (`network_on_limit`). `tta` "d4" evaluates the mean output over each
+    image's 8 views (`training.symmetry`), with its own temperature.
     Raises runs.RunError or EvaluateError with a message for the user.
     """
     run, description = runs.resolve_run(model_dir, network)
@@ -232,11 +242,11 @@ def evaluate_run(model_dir, config: str | None, data_dir, split: str, out=None,
     earlier = read_limit(limit_from, config, split) if limit_from else None
     model = runs.load_model(run)
     cal = ensure_temperature(run, model, trained_on or config, data_dir, batch_size,
-                             refit_calibration)
-    data = predict_split(model, config, data_dir, split, batch_size)
+                             refit_calibration, tta)
+    data = predict_split(model, config, data_dir, split, batch_size, tta)
     from training.data import data_version
     metrics = {"config": config, "split": split, "data_version": data_version(config, data_dir),
-               "model_dir": str(run),
+               "model_dir": str(run), "tta": tta,
                "trained_on": trained_on, "decision": "substructure if p_substructure > threshold "
                "(raw softmax; temperature scaling does not move a 0.5 threshold)"}
     metrics.update(summarize(data["probs"][:, 1], data["label"], data["m_high"],
@@ -319,6 +329,10 @@ def _parser() -> argparse.ArgumentParser:
                              "and split, instead of fitting again (the fit does not depend on the network)")
     parser.add_argument("--refit_calibration", action="store_true",
                         help="fit the temperature again even if RUN/calibration.json exists")
+    parser.add_argument("--tta", choices=TTA_CHOICES, default="none",
+                        help="d4: each image's probability is the mean over its 8 quarter turns and "
+                             "flips, with a temperature of its own (RUN/calibration_d4.json); "
+                             "default none, as the paper")
     parser.add_argument("--compare", nargs="+", metavar="METRICS_JSON", default=None,
                         help="deprecated: use `lens-evaluate compare`")
     parser.add_argument("--labels", nargs="+", default=None, help="deprecated, with --compare")
@@ -378,7 +392,7 @@ def main(argv=None) -> int:
             raise EvaluateError(f"--threshold {args.threshold} must lie strictly between 0 and 1")
         metrics = evaluate_run(args.model_dir, args.config, args.data_dir, args.split, args.out,
                                args.threshold, args.batch_size, args.refit_calibration,
-                               args.network, args.limit, args.limit_from)
+                               args.network, args.limit, args.limit_from, args.tta)
     except (runs.RunError, EvaluateError) as err:
         return fail("lens-evaluate", err)
     except OSError as err:  # an unwritable --out, a full disk

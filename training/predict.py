@@ -31,6 +31,7 @@ import numpy as np
 from lens_common.cli import fail
 from training import calibration, runs
 from training.cli import positive_int
+from training.symmetry import TTA_CHOICES, averaged
 
 IMAGE_SHAPE = (79, 79)  # models.INPUT_SHAPE[:2] (tested); not imported, so --help needs no Keras
 PIXEL_SCALE = 5.0 / 79  # arcsec, the datasets' (lens_tfds.config; tested)
@@ -209,20 +210,25 @@ def bright_centre_warning(images: np.ndarray) -> str | None:
 
 
 def predict_probabilities(model, images: np.ndarray, temperature: float | None = None,
-                          batch_size: int = 256) -> tuple[np.ndarray, np.ndarray]:
+                          batch_size: int = 256, tta: str = "none") -> tuple[np.ndarray, np.ndarray]:
     """Substructure probability (N,) of each image in `images` (N, 79, 79, 1), and (N,) bool: True
     where the network is blind to the image (`models.paper_cnn.blind_images`: a whole dense layer
     off, so the probability is the one constant it gives every such image).
 
-    With a `temperature`, the softmax outputs are rescaled by it (calibration.apply_temperature).
+    With `tta` "d4" the softmax outputs are means over the 8 views of each image
+    (`training.symmetry`). With a `temperature`, they are then rescaled by it
+    (calibration.apply_temperature).
     """
     from models.paper_cnn import blind_images, dense_unit_outputs
 
-    probs, units = dense_unit_outputs(model, images, batch_size)
-    probs = probs.astype(np.float64)
+    def predict(views):
+        probs, units = dense_unit_outputs(model, views, batch_size)
+        return probs.astype(np.float64), blind_images(units, len(views))
+
+    probs, blind = averaged(predict, images, tta)
     if temperature is not None:
         probs = calibration.apply_temperature(calibration.logits_from_probs(probs), temperature)
-    return probs[:, 1], blind_images(units, len(images))
+    return probs[:, 1], blind
 
 
 def blind_warning(blind: np.ndarray, p: np.ndarray) -> str | None:
@@ -261,6 +267,10 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--center", nargs=2, type=float, default=None, metavar=("RA", "DEC"),
                         help="cut 79x79 pixels around this position (ICRS degrees) from each FITS "
                              "image with a celestial WCS (default for a larger image: its centre)")
+    parser.add_argument("--tta", choices=TTA_CHOICES, default="none",
+                        help="d4: the mean probability over each image's 8 quarter turns and flips, "
+                             "calibrated by RUN/calibration_d4.json (`lens-evaluate --tta d4` fits "
+                             "it); more sensitive, 8 times the work (docs/RESULTS.md)")
     parser.add_argument("--batch_size", type=positive_int, default=256)
     return parser
 
@@ -305,9 +315,10 @@ def main(argv=None) -> int:
     try:
         run, description = runs.resolve_run(args.model_dir, args.network)
         temperature = None
-        info = None if args.no_calibration else calibration.read_calibration(run)
+        cal_path = run / calibration.calibration_file(args.tta)
+        info = None if args.no_calibration else calibration.read_calibration(run, args.tta)
         if info is not None and not calibration.matches_model(info, runs.model_digest(run)):
-            print(f"lens-predict: {run / calibration.CALIBRATION_FILE} was fitted for another "
+            print(f"lens-predict: {cal_path} was fitted for another "
                   f"model.keras (retrained?); not applying it (re-run lens-evaluate to refit)",
                   file=sys.stderr)
         elif info is not None:
@@ -330,8 +341,8 @@ def main(argv=None) -> int:
 
     print(f"lens-predict: using {description}", file=sys.stderr)
     if temperature is not None:
-        print(f"lens-predict: applying temperature T = {temperature:.4g} from "
-              f"{run / calibration.CALIBRATION_FILE}", file=sys.stderr)
+        print(f"lens-predict: applying temperature T = {temperature:.4g} from {cal_path}",
+              file=sys.stderr)
     else:
         print("lens-predict: no temperature applied (raw softmax probabilities)", file=sys.stderr)
     rows = []
@@ -341,7 +352,7 @@ def main(argv=None) -> int:
         except runs.RunError as err:
             return fail("lens-predict", err, EXIT_NO_NETWORK)
         p, blind = predict_probabilities(model, np.concatenate([s for _, s in stacks]), temperature,
-                                         args.batch_size)
+                                         args.batch_size, args.tta)
         start = 0  # in the order of the concatenation: file by file, image by image
         for name, stack in stacks:
             end = start + len(stack)
