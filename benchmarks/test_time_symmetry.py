@@ -1,0 +1,91 @@
+"""What averaging over the 8 views of each image (`--tta d4`) and over several networks buys.
+
+    python benchmarks/test_time_symmetry.py --data_dir D --split validation RUN [RUN ...]
+        [--labels a b ...] [--config nsub_p01] [--cache PROBS.npz]
+
+Each RUN is a lens-fit folder (model.keras). For each network, then for the mean output of all of
+them (an ensemble), it prints ROC AUC and TPR % at 10% and 20% FPR per m_high bin from 1e8 M_sun,
+plain (one view, as lens-evaluate's default) and with `d4` (lens-evaluate --tta d4), side by side,
+all on the same split in one run. Outputs come from `training.evaluate.predict_split`, the path
+lens-evaluate uses; `--cache` keeps them, so a second run only prints.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from training import runs  # noqa: E402
+from training.evaluate import predict_split  # noqa: E402
+from training.metrics import MASS_EDGES, roc_auc, tpr_at_fpr  # noqa: E402
+from training.symmetry import TTA_CHOICES  # noqa: E402
+
+
+def outputs(run_dirs, labels, config, data_dir, split, cache) -> tuple[dict, dict]:
+    """({(label, tta): p_substructure (N,)}, truth {"label", "m_high"}), read from `cache` when
+    it holds them all and written there otherwise."""
+    keys = [f"{label}|{tta}" for label in labels for tta in TTA_CHOICES]
+    if cache and Path(cache).is_file():
+        held = np.load(cache)
+        if set(keys) <= set(held.files):
+            return ({tuple(k.split("|")): held[k] for k in keys},
+                    {"label": held["label"], "m_high": held["m_high"]})
+    probs, truth = {}, None
+    for run, label in zip(run_dirs, labels):
+        model = runs.load_model(Path(run), compile=False)
+        for tta in TTA_CHOICES:
+            data = predict_split(model, config, data_dir, split, tta=tta)
+            probs[(label, tta)] = data["probs"][:, 1]
+            truth = truth or {"label": data["label"], "m_high": data["m_high"]}
+            print(f"  {label} {tta}: done", file=sys.stderr, flush=True)
+    if cache:
+        np.savez(cache, **{"|".join(k): v for k, v in probs.items()}, **truth)
+    return probs, truth
+
+
+def _pct(rate) -> str:
+    return "-" if rate is None else f"{100 * rate:.1f}"
+
+
+def row(name: str, p, truth) -> str:
+    _, bins = tpr_at_fpr(p, truth["label"], truth["m_high"], MASS_EDGES)
+    cells = [f"{_pct(b['tpr_at_fpr']['0.1'])} / {_pct(b['tpr_at_fpr']['0.2'])}" for b in bins]
+    return f"| {name} | {roc_auc(p, truth['label']):.3f} | " + " | ".join(cells) + " |"
+
+
+def table(probs: dict, truth: dict, labels: list[str]) -> str:
+    head = " | ".join(f"{lo:.0e} - {hi:.0e}" for lo, hi in zip(MASS_EDGES[:-1], MASS_EDGES[1:]))
+    lines = [f"TPR % at FPR 10% / 20% per m_high bin (M_sun); {len(truth['label'])} images", "",
+             f"| network | ROC AUC | {head} |", "|---|---|" + "---|" * (len(MASS_EDGES) - 1)]
+    for label in labels:
+        for tta in TTA_CHOICES:
+            lines.append(row(f"{label}, {tta}", probs[(label, tta)], truth))
+    if len(labels) > 1:
+        for tta in TTA_CHOICES:
+            mean = np.mean([probs[(label, tta)] for label in labels], axis=0)
+            lines.append(row(f"mean of {len(labels)}, {tta}", mean, truth))
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("runs", nargs="+", metavar="RUN")
+    parser.add_argument("--labels", nargs="+", default=None)
+    parser.add_argument("--config", default="nsub_p01")
+    parser.add_argument("--data_dir", required=True)
+    parser.add_argument("--split", default="validation")
+    parser.add_argument("--cache", default=None, metavar="PROBS.npz")
+    args = parser.parse_args(argv)
+    labels = args.labels or [Path(r).name for r in args.runs]
+    if len(labels) != len(args.runs) or len(set(labels)) != len(labels):
+        parser.error("give one distinct --labels entry per RUN")
+    probs, truth = outputs(args.runs, labels, args.config, args.data_dir, args.split, args.cache)
+    print(table(probs, truth, labels))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
