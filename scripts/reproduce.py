@@ -47,7 +47,10 @@ PAPER_CONFIGS = ["single_p01", "single_p10", "single_p33", "nsub_p01", "nsub_p10
 CONFIGS = PAPER_CONFIGS + ["nsub_p01_dim"]
 # Networks beyond the paper's recipe: name -> (the config it trains on, the lens-fit arguments of its
 # recipe). Its build is its config's; its run, evaluation and shipped folder are the name's.
-RECIPES = {"nsub_p01_best": ("nsub_p01", {"min_train_m_high": 1e9})}  # docs/experiments/recipe_search.md
+# docs/experiments/recipe_search.md; the wide one leads when scored over the 8 views
+# (docs/experiments/test_time_symmetry.md)
+RECIPES = {"nsub_p01_best": ("nsub_p01", {"min_train_m_high": 1e9}),
+           "nsub_p01_wide": ("nsub_p01", {"min_train_m_high": 1e9, "model": "paper_cnn_wide"})}
 NETWORKS = CONFIGS + list(RECIPES)
 PAPER_RECIPE = {"min_train_m_high": None}  # a config's own network: every positive
 VERSION = str(Builder.VERSION)  # a build, fit or evaluation of another builder version is not done
