@@ -1,18 +1,22 @@
 """What averaging over the 8 views of each image (`--tta d4`) and over several networks buys.
 
     python benchmarks/test_time_symmetry.py --data_dir D --split validation RUN [RUN ...]
-        [--labels a b ...] [--config nsub_p01] [--cache PROBS.npz]
+        [--labels a b ...] [--config nsub_p01] [--cache PROBS.npz] [--bootstrap 1000]
 
 Each RUN is a lens-fit folder (model.keras). For each network, then for the mean output of all of
 them (an ensemble), it prints ROC AUC and TPR % at 10% and 20% FPR per m_high bin from 1e8 M_sun,
 plain (one view, as lens-evaluate's default) and with `d4` (lens-evaluate --tta d4), side by side,
 all on the same split in one run. Outputs come from `training.evaluate.predict_split`, the path
-lens-evaluate uses; `--cache` keeps them, so a second run only prints.
+lens-evaluate uses; `--cache` keeps them, so a second run only prints. `--bootstrap B` adds, per
+network, the gain of d4 over plain (AUC, and TPR at 10% FPR per bin from 1e9 M_sun) with its 95%
+interval from B resamplings of the split's images (the same resampled images for both, so the
+interval is that of the paired difference).
 """
 from __future__ import annotations
 
 import argparse
 import sys
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -70,6 +74,39 @@ def table(probs: dict, truth: dict, labels: list[str]) -> str:
     return "\n".join(lines)
 
 
+def gains(probs: dict, truth: dict, labels: list[str], resamples: int, seed: int = 0) -> str:
+    """The markdown table of d4 minus plain per network: AUC and TPR % at 10% FPR per bin from
+    1e9 M_sun, each as the difference on the split [2.5, 97.5 percentiles over `resamples`
+    bootstrap resamplings of its images]."""
+    rng = np.random.default_rng(seed)
+    n = len(truth["label"])
+    draws = [rng.integers(0, n, n) for _ in range(resamples)]
+    edges = [e for e in zip(MASS_EDGES[:-1], MASS_EDGES[1:]) if e[0] >= 1e9]
+
+    def scores(p, idx):
+        lab, m = truth["label"][idx], truth["m_high"][idx]
+        _, bins = tpr_at_fpr(p[idx], lab, m, MASS_EDGES)
+        tprs = [b["tpr_at_fpr"]["0.1"] for b in bins if b["low"] >= 1e9]
+        return np.array([roc_auc(p[idx], lab), *[np.nan if t is None else 100 * t for t in tprs]])
+
+    head = " | ".join(f"TPR {lo:.0e} - {hi:.0e}" for lo, hi in edges)
+    lines = [f"d4 minus plain [95% interval over {resamples} resamplings of the images]", "",
+             f"| network | AUC | {head} |", "|---|---|" + "---|" * len(edges)]
+    everything = np.arange(n)
+    for label in labels:
+        plain, d4 = probs[(label, "none")], probs[(label, "d4")]
+        point = scores(d4, everything) - scores(plain, everything)
+        spread = np.array([scores(d4, idx) - scores(plain, idx) for idx in draws])
+        with warnings.catch_warnings():  # an empty bin has no TPR in any resampling
+            warnings.simplefilter("ignore", RuntimeWarning)
+            low, high = np.nanpercentile(spread, [2.5, 97.5], axis=0)
+        digits = [3] + [1] * len(edges)
+        cells = ["-" if np.isnan(x) else f"{x:+.{d}f} [{lo:+.{d}f}, {hi:+.{d}f}]"
+                 for x, lo, hi, d in zip(point, low, high, digits)]
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("runs", nargs="+", metavar="RUN")
@@ -78,12 +115,16 @@ def main(argv=None) -> int:
     parser.add_argument("--data_dir", required=True)
     parser.add_argument("--split", default="validation")
     parser.add_argument("--cache", default=None, metavar="PROBS.npz")
+    parser.add_argument("--bootstrap", type=int, default=0, metavar="B")
     args = parser.parse_args(argv)
     labels = args.labels or [Path(r).name for r in args.runs]
     if len(labels) != len(args.runs) or len(set(labels)) != len(labels):
         parser.error("give one distinct --labels entry per RUN")
     probs, truth = outputs(args.runs, labels, args.config, args.data_dir, args.split, args.cache)
     print(table(probs, truth, labels))
+    if args.bootstrap:
+        print()
+        print(gains(probs, truth, labels, args.bootstrap))
     return 0
 
 
