@@ -136,6 +136,11 @@ def statements(load: Callable[[str], dict | None]) -> list[tuple[str, str, str]]
     for pop in POPULATIONS:
         row(f"{pop}: accuracy falls as noise rises, 1 / 10 / 33% (bins above {100 * FALLS_ABOVE:.0f}%)",
             [f"{pop}_{p}" for p in NOISE], falls)
+    # "very similar in all three data sets for the three levels of uncorrelated noise", read as
+    # the spec does (issue 37): each population's accuracy alike at 1, 10 and 33%.
+    for pop in POPULATIONS:
+        row(f"{pop}: very similar at the three noise levels, 1 / 10 / 33% (within {100 * SIMILAR:.0f} "
+            "points in every bin shown)", [f"{pop}_{p}" for p in NOISE], similar)
 
     def correlated(*ms):
         bins = [_bins(m) for m in ms]

@@ -11,7 +11,7 @@ import results_tables  # noqa: E402
 EDGES = [(1e8, 5e8), (5e8, 1e9), (1e9, 5e9), (5e9, 1e10), (1e10, 5e10), (5e10, 1e11)]
 # Accuracies (%) per m_high bin that agree with every statement of the paper.
 AGREE = {
-    "p01": [30, 35, 55, 80, 90, 95], "p10": [25, 30, 52, 70, 85, 94], "p33": [20, 25, 51, 60, 75, 93],
+    "p01": [30, 35, 55, 80, 90, 95], "p10": [25, 30, 52, 75, 85, 94], "p33": [20, 25, 51, 71, 81, 93],
     "l005": [22, 28, 50, 65, 80, 90], "l010": [20, 25, 45, 60, 78, 85],
 }
 
@@ -43,16 +43,20 @@ def test_a_study_that_agrees_is_yes_everywhere():
 
 def test_each_disagreement_is_a_no_in_its_own_row():
     study = agreeing()
-    # Above 10% there: noise does not lower it, and nsub is 15 points from single and fsub at 33%.
-    study["nsub_p33"]["substructure_bins"][4]["accuracy"] = 0.90
+    # Above 10% there: noise does not lower it, nsub is 15 points from single and fsub at 33%, and
+    # 11 from its own 10%.
+    study["nsub_p33"]["substructure_bins"][4]["accuracy"] = 0.96
     study["anywhere_p01"]["roc_auc"] = 0.53  # 5.2 standard errors from 0.5
     rows = paper_statements.statements(study.get)
     wrong = {s for s, _, v in rows if v == "**no**"}
     assert wrong == {"nsub: accuracy falls as noise rises, 1 / 10 / 33% (bins above 60%)",
+                     "nsub: very similar at the three noise levels, 1 / 10 / 33% (within 10 points in every bin shown)",
                      "33% noise: single, nsub and fsub very similar (within 10 points in every bin shown)",
                      "the null test (anywhere) at chance (AUC within 3 standard errors of 0.5)"}
     similar = next(m for s, m, _ in rows if s.startswith("33% noise"))
     assert similar == "largest spread 15.0 points, in 1e+10 - 5e+10"
+    across = next(m for s, m, _ in rows if s.startswith("nsub: very similar"))
+    assert across == "largest spread 11.0 points, in 1e+10 - 5e+10"  # 90 / 85 / 96
     chance = next(m for s, m, _ in rows if s.startswith("the null test"))
     assert chance == "AUC 0.530, 5.2 standard errors from 0.5"
     # The top bins at 1 / 10 / 33% no longer overlap: the nsub top-bin statement fails too.
