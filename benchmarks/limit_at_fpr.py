@@ -1,0 +1,87 @@
+"""The marginal limit in the networks' units: TPR at a fixed FPR of two reference observers.
+
+    python benchmarks/limit_at_fpr.py EVAL/metrics.json [--fpr 0.1 0.2]
+
+EVAL is a `lens-evaluate --limit N` evaluation: per substructure image, delta_chi2_marginal is
+the chi^2 that no smooth lens and source explain (`lens_tfds.observer`). With Gaussian noise of
+the variance the fit uses, that is the noncentrality lambda of each reference test:
+
+- **known signal** (an upper bound): the likelihood ratio of the image's own subhalo signal
+  against the best smooth model, as if its form were known. Its statistic is N(0, 1) without and
+  N(sqrt(lambda), 1) with it, so TPR = Phi(sqrt(lambda) - z_(1 - FPR)).
+- **goodness of fit** (what a perfect smooth-model fitter alone gives, knowing nothing of
+  subhalos): the chi^2 of the best smooth fit to the noisy image, chi^2 with `DOF` degrees of
+  freedom without substructure and noncentral chi^2 (DOF, lambda) with it, so TPR =
+  ncx2.sf(chi2.isf(FPR, DOF), DOF, lambda).
+
+Both are linear-model approximations around the fit and ignore the search over positions that a
+real subhalo detector makes (the look-elsewhere effect), so the first is above any detector. Per
+m_high bin it prints the mean TPR of each over the limit's images and the network's TPR at the
+same FPR on the whole split (from the same metrics.json), side by side.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+import numpy as np
+from scipy import stats
+
+DOF = 79 * 79  # pixels of an image; the 6 + 7 C fitted parameters shift both tests' thresholds alike
+
+
+def known_signal_tpr(lam, fpr: float) -> np.ndarray:
+    """TPR of the known-signal likelihood-ratio test at `fpr` for noncentralities `lam`."""
+    return stats.norm.sf(stats.norm.isf(fpr) - np.sqrt(np.asarray(lam, np.float64)))
+
+
+def goodness_of_fit_tpr(lam, fpr: float, dof: int = DOF) -> np.ndarray:
+    """TPR of the chi^2 goodness-of-fit test with `dof` degrees of freedom at `fpr`."""
+    lam = np.asarray(lam, np.float64)
+    return np.where(lam > 0, stats.ncx2.sf(stats.chi2.isf(fpr, dof), dof, np.maximum(lam, 1e-12)), fpr)
+
+
+def table(metrics: dict, fprs: list[float]) -> str:
+    limit = metrics.get("limit")
+    if not limit or not limit.get("examples"):
+        raise ValueError("the metrics.json holds no limit examples: evaluate with lens-evaluate --limit N")
+    ex = limit["examples"]
+    m = np.array([e["m_high"] for e in ex], np.float64)
+    lam = np.array([e["delta_chi2_marginal"] for e in ex], np.float64)
+    head = " | ".join(f"known signal {100 * f:g}% | goodness of fit {100 * f:g}% | network {100 * f:g}%" for f in fprs)
+    lines = [f"TPR % at FPR, per m_high bin (M_sun): the reference observers on the limit's {len(ex)} "
+             "substructure images, the network on the whole split", "",
+             f"| m_high bin | limit n | {head} |", "|---|---|" + "---|---|---|" * len(fprs)]
+    for i, (b, net) in enumerate(zip(limit["bins"], metrics["substructure_bins"])):
+        last = i == len(limit["bins"]) - 1
+        inside = (m >= b["m_low"]) & ((m < b["m_high"]) | (last & (m == b["m_high"])))
+        cells = []
+        for f in fprs:
+            rate = (net.get("tpr_at_fpr") or {}).get(f"{f:g}")
+            if inside.any():
+                cells += [f"{100 * known_signal_tpr(lam[inside], f).mean():.1f}",
+                          f"{100 * goodness_of_fit_tpr(lam[inside], f).mean():.1f}"]
+            else:
+                cells += ["-", "-"]
+            cells.append("-" if rate is None else f"{100 * rate:.1f}")
+        lines.append(f"| {b['m_low']:.0e} - {b['m_high']:.0e} | {int(inside.sum())} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("metrics", metavar="METRICS_JSON")
+    parser.add_argument("--fpr", type=float, nargs="+", default=[0.1, 0.2])
+    args = parser.parse_args(argv)
+    try:
+        with open(args.metrics) as f:
+            print(table(json.load(f), args.fpr))
+    except (OSError, ValueError, KeyError) as err:
+        print(f"limit_at_fpr: {args.metrics}: {err}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
