@@ -17,7 +17,8 @@ the variance the fit uses, that is the noncentrality lambda of each reference te
 Both are linear-model approximations around the fit and ignore the search over positions that a
 real subhalo detector makes (the look-elsewhere effect), so the first is above any detector. Per
 m_high bin it prints the mean TPR of each over the limit's images and the network's TPR at the
-same FPR on the whole split (from the same metrics.json), side by side.
+same FPR on the whole split (from the same metrics.json), side by side, with the bin's median
+delta_chi2_marginal.
 """
 from __future__ import annotations
 
@@ -52,11 +53,12 @@ def table(metrics: dict, fprs: list[float]) -> str:
     head = " | ".join(f"known signal {100 * f:g}% | goodness of fit {100 * f:g}% | network {100 * f:g}%" for f in fprs)
     lines = [f"TPR % at FPR, per m_high bin (M_sun): the reference observers on the limit's {len(ex)} "
              "substructure images, the network on the whole split", "",
-             f"| m_high bin | limit n | {head} |", "|---|---|" + "---|---|---|" * len(fprs)]
+             f"| m_high bin | limit n | median delta_chi2_marginal | {head} |",
+             "|---|---|---|" + "---|---|---|" * len(fprs)]
     for i, (b, net) in enumerate(zip(limit["bins"], metrics["substructure_bins"])):
         last = i == len(limit["bins"]) - 1
         inside = (m >= b["m_low"]) & ((m < b["m_high"]) | (last & (m == b["m_high"])))
-        cells = []
+        cells = [f"{np.median(lam[inside]):.0f}" if inside.any() else "-"]
         for f in fprs:
             rate = (net.get("tpr_at_fpr") or {}).get(f"{f:g}")
             if inside.any():

@@ -44,8 +44,8 @@ def test_the_table_puts_both_observers_beside_the_network(tmp_path, capsys):
     path.write_text(json.dumps(metrics))
     assert limit_at_fpr.main([str(path), "--fpr", "0.1"]) == 0
     lines = capsys.readouterr().out.splitlines()
-    assert lines[-2] == "| 1e+09 - 5e+09 | 2 | 55.0 | 55.0 | 25.0 |"  # the mean of 0.1 and 1
-    assert lines[-1] == "| 5e+09 - 1e+10 | 0 | - | - | 50.0 |"
+    assert lines[-2] == "| 1e+09 - 5e+09 | 2 | 5000 | 55.0 | 55.0 | 25.0 |"  # the mean of 0.1 and 1
+    assert lines[-1] == "| 5e+09 - 1e+10 | 0 | - | - | - | 50.0 |"
     path.write_text(json.dumps({"substructure_bins": []}))
     assert limit_at_fpr.main([str(path)]) == 1
     assert "lens-evaluate --limit N" in capsys.readouterr().err
