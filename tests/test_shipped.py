@@ -51,9 +51,10 @@ def test_lens_predict_without_model_dir_uses_the_shipped_network(shipped, tmp_pa
     assert "using the shipped nsub_p01 network" in captured.err
     p = [float(line.split("\t")[2]) for line in captured.out.splitlines()]
     assert len(p) == 4 and all(0.0 <= v <= 1.0 for v in p)
-    # one known prediction of the shipped model.keras (sha256 1d706127...) on builder 3.0.0's test
-    # image 1 (m_high 4.7e8 M_sun) at T = 1.2275; a newly shipped network or builder must update it
-    assert p[1] == pytest.approx(0.689825, abs=1e-4)
+    # one known prediction of the shipped model.keras (sha256 5442727f..., trained on 3.0.0) on
+    # builder 3.0.0's test image 1 (m_high 4.7e8 M_sun) at T = 1.3412; a newly shipped network or
+    # builder must update it
+    assert p[1] == pytest.approx(0.669364, abs=1e-4)
     # the same numbers as the network itself, through the stored temperature
     t = json.loads((shipped / "calibration.json").read_text())["temperature"]
     expected, _ = predict.predict_probabilities(runs.load_model(shipped), images[..., None], t)
