@@ -25,9 +25,13 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 
 import numpy as np
 from scipy import stats
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from training.metrics import bin_masks  # noqa: E402
 
 DOF = 79 * 79  # pixels of an image; the 6 + 7 C fitted parameters shift both tests' thresholds alike
 
@@ -55,9 +59,8 @@ def table(metrics: dict, fprs: list[float]) -> str:
              "substructure images, the network on the whole split", "",
              f"| m_high bin | limit n | median delta_chi2_marginal | {head} |",
              "|---|---|---|" + "---|---|---|" * len(fprs)]
-    for i, (b, net) in enumerate(zip(limit["bins"], metrics["substructure_bins"])):
-        last = i == len(limit["bins"]) - 1
-        inside = (m >= b["m_low"]) & ((m < b["m_high"]) | (last & (m == b["m_high"])))
+    edges = [b["m_low"] for b in limit["bins"]] + [limit["bins"][-1]["m_high"]]
+    for (low, high, inside), net in zip(bin_masks(m, edges), metrics["substructure_bins"]):
         cells = [f"{np.median(lam[inside]):.0f}" if inside.any() else "-"]
         for f in fprs:
             rate = (net.get("tpr_at_fpr") or {}).get(f"{f:g}")
@@ -67,7 +70,7 @@ def table(metrics: dict, fprs: list[float]) -> str:
             else:
                 cells += ["-", "-"]
             cells.append("-" if rate is None else f"{100 * rate:.1f}")
-        lines.append(f"| {b['m_low']:.0e} - {b['m_high']:.0e} | {int(inside.sum())} | " + " | ".join(cells) + " |")
+        lines.append(f"| {low:.0e} - {high:.0e} | {int(inside.sum())} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 

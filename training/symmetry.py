@@ -23,11 +23,13 @@ def d4_orbit(images) -> list[np.ndarray]:
 def averaged(predict, images, tta: str) -> tuple[np.ndarray, np.ndarray]:
     """`predict(images)` -> (probs (N, classes), blind (N,) bool), averaged as `tta` says: "none"
     is `predict` itself, "d4" the mean probabilities over `d4_orbit`, blind where the network is
-    blind to all 8 views (then every view gets its one constant output)."""
+    blind to all 8 views (then every view gets its one constant output). `predict` is called once,
+    on the 8 views stacked (8 N images)."""
     if tta not in TTA_CHOICES:
         raise ValueError(f"--tta {tta!r} is not one of {', '.join(TTA_CHOICES)}")
     if tta == "none":
         return predict(images)
-    views = [predict(view) for view in d4_orbit(images)]
-    probs = np.mean([p for p, _ in views], axis=0)
-    return probs, np.logical_and.reduce([b for _, b in views])
+    views = d4_orbit(images)
+    probs, blind = predict(np.concatenate(views))
+    n = len(views[0])
+    return probs.reshape(len(views), n, -1).mean(axis=0), blind.reshape(len(views), n).all(axis=0)
