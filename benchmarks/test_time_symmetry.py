@@ -2,6 +2,7 @@
 
     python benchmarks/test_time_symmetry.py --data_dir D --split validation RUN [RUN ...]
         [--labels a b ...] [--config nsub_p01] [--cache PROBS.npz] [--bootstrap 1000]
+        [--versus a]
 
 Each RUN is a lens-fit folder (model.keras). For each network, then for the mean output of all of
 them (an ensemble), it prints ROC AUC and TPR % at 10% and 20% FPR per m_high bin from 1e8 M_sun,
@@ -10,7 +11,8 @@ all on the same split in one run. Outputs come from `training.evaluate.predict_s
 lens-evaluate uses; `--cache` keeps them, so a second run only prints. `--bootstrap B` adds, per
 network, the gain of d4 over plain (AUC, and TPR at 10% FPR per bin from 1e9 M_sun) with its 95%
 interval from B resamplings of the split's images (the same resampled images for both, so the
-interval is that of the paired difference).
+interval is that of the paired difference). `--versus LABEL` adds the same for each network, and
+their mean, against that one.
 """
 from __future__ import annotations
 
@@ -29,24 +31,26 @@ from training.symmetry import TTA_CHOICES  # noqa: E402
 
 
 def outputs(run_dirs, labels, config, data_dir, split, cache) -> tuple[dict, dict]:
-    """({(label, tta): p_substructure (N,)}, truth {"label", "m_high"}), read from `cache` when
-    it holds them all and written there otherwise."""
-    keys = [f"{label}|{tta}" for label in labels for tta in TTA_CHOICES]
-    if cache and Path(cache).is_file():
-        held = np.load(cache)
-        if set(keys) <= set(held.files):
-            return ({tuple(k.split("|")): held[k] for k in keys},
-                    {"label": held["label"], "m_high": held["m_high"]})
-    probs, truth = {}, None
+    """({(label, tta): p_substructure (N,)}, truth {"label", "m_high"}). A network whose outputs
+    `cache` holds is read from there; the others are predicted, and the cache then keeps them all
+    (what it held besides included)."""
+    held = dict(np.load(cache)) if cache and Path(cache).is_file() else {}
+    probs, truth = {}, ({"label": held["label"], "m_high": held["m_high"]} if held else None)
     for run, label in zip(run_dirs, labels):
+        if all(f"{label}|{tta}" in held for tta in TTA_CHOICES):
+            probs.update({(label, tta): held[f"{label}|{tta}"] for tta in TTA_CHOICES})
+            continue
         model = runs.load_model(Path(run), compile=False)
         for tta in TTA_CHOICES:
             data = predict_split(model, config, data_dir, split, tta=tta)
+            if truth is not None and not np.array_equal(truth["label"], data["label"]):
+                raise SystemExit(f"error: {cache} holds another split's images than {split}")
             probs[(label, tta)] = data["probs"][:, 1]
             truth = truth or {"label": data["label"], "m_high": data["m_high"]}
             print(f"  {label} {tta}: done", file=sys.stderr, flush=True)
-    if cache:
-        np.savez(cache, **{"|".join(k): v for k, v in probs.items()}, **truth)
+    if cache and any(f"{label}|{tta}" not in held for label, tta in probs):
+        held.update({"|".join(k): v for k, v in probs.items()}, **truth)
+        np.savez(cache, **held)
     return probs, truth
 
 
@@ -74,10 +78,10 @@ def table(probs: dict, truth: dict, labels: list[str]) -> str:
     return "\n".join(lines)
 
 
-def gains(probs: dict, truth: dict, labels: list[str], resamples: int, seed: int = 0) -> str:
-    """The markdown table of d4 minus plain per network: AUC and TPR % at 10% FPR per bin from
-    1e9 M_sun, each as the difference on the split [2.5, 97.5 percentiles over `resamples`
-    bootstrap resamplings of its images]."""
+def differences(pairs: dict, truth: dict, resamples: int, title: str, seed: int = 0) -> str:
+    """The markdown table of each `pairs` row {name: (p_a, p_b)}: a minus b in AUC and in TPR %
+    at 10% FPR per bin from 1e9 M_sun, each as the difference on the split [2.5, 97.5 percentiles
+    over `resamples` bootstrap resamplings of its images, the same images for a and b]."""
     rng = np.random.default_rng(seed)
     n = len(truth["label"])
     draws = [rng.integers(0, n, n) for _ in range(resamples)]
@@ -90,21 +94,40 @@ def gains(probs: dict, truth: dict, labels: list[str], resamples: int, seed: int
         return np.array([roc_auc(p[idx], lab), *[np.nan if t is None else 100 * t for t in tprs]])
 
     head = " | ".join(f"TPR {lo:.0e} - {hi:.0e}" for lo, hi in edges)
-    lines = [f"d4 minus plain [95% interval over {resamples} resamplings of the images]", "",
+    lines = [f"{title} [95% interval over {resamples} resamplings of the images]", "",
              f"| network | AUC | {head} |", "|---|---|" + "---|" * len(edges)]
     everything = np.arange(n)
-    for label in labels:
-        plain, d4 = probs[(label, "none")], probs[(label, "d4")]
-        point = scores(d4, everything) - scores(plain, everything)
-        spread = np.array([scores(d4, idx) - scores(plain, idx) for idx in draws])
+    for name, (a, b) in pairs.items():
+        point = scores(a, everything) - scores(b, everything)
+        spread = np.array([scores(a, idx) - scores(b, idx) for idx in draws])
         with warnings.catch_warnings():  # an empty bin has no TPR in any resampling
             warnings.simplefilter("ignore", RuntimeWarning)
             low, high = np.nanpercentile(spread, [2.5, 97.5], axis=0)
         digits = [3] + [1] * len(edges)
         cells = ["-" if np.isnan(x) else f"{x:+.{d}f} [{lo:+.{d}f}, {hi:+.{d}f}]"
                  for x, lo, hi, d in zip(point, low, high, digits)]
-        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
+
+
+def gains(probs: dict, truth: dict, labels: list[str], resamples: int) -> str:
+    """d4 minus plain for each network (`differences`)."""
+    pairs = {label: (probs[(label, "d4")], probs[(label, "none")]) for label in labels}
+    return differences(pairs, truth, resamples, "d4 minus plain")
+
+
+def versus(probs: dict, truth: dict, labels: list[str], reference: str, resamples: int) -> str:
+    """Each other network, and the mean of them all, minus `reference` at the same tta
+    (`differences`)."""
+    mean = {tta: np.mean([probs[(label, tta)] for label in labels], axis=0) for tta in TTA_CHOICES}
+    pairs = {}
+    for tta in TTA_CHOICES:
+        for label in labels:
+            if label != reference:
+                pairs[f"{label}, {tta}"] = (probs[(label, tta)], probs[(reference, tta)])
+        if len(labels) > 2:
+            pairs[f"mean of {len(labels)}, {tta}"] = (mean[tta], probs[(reference, tta)])
+    return differences(pairs, truth, resamples, f"minus {reference} at the same tta")
 
 
 def main(argv=None) -> int:
@@ -116,15 +139,22 @@ def main(argv=None) -> int:
     parser.add_argument("--split", default="validation")
     parser.add_argument("--cache", default=None, metavar="PROBS.npz")
     parser.add_argument("--bootstrap", type=int, default=0, metavar="B")
+    parser.add_argument("--versus", default=None, metavar="LABEL",
+                        help="with --bootstrap: each network minus this one")
     args = parser.parse_args(argv)
     labels = args.labels or [Path(r).name for r in args.runs]
     if len(labels) != len(args.runs) or len(set(labels)) != len(labels):
         parser.error("give one distinct --labels entry per RUN")
+    if args.versus is not None and (args.versus not in labels or not args.bootstrap):
+        parser.error(f"--versus {args.versus}: needs --bootstrap and one of the labels {labels}")
     probs, truth = outputs(args.runs, labels, args.config, args.data_dir, args.split, args.cache)
     print(table(probs, truth, labels))
     if args.bootstrap:
         print()
         print(gains(probs, truth, labels, args.bootstrap))
+    if args.versus is not None:
+        print()
+        print(versus(probs, truth, labels, args.versus, args.bootstrap))
     return 0
 
 

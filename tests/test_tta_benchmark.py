@@ -3,6 +3,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 import test_time_symmetry as tts  # noqa: E402
@@ -44,3 +45,57 @@ def test_the_gain_of_d4_is_a_paired_difference_with_its_bootstrap_interval(tmp_p
     assert rows["b"][:2] == ["+0.000 [+0.000, +0.000]", "+0.0 [+0.0, +0.0]"]  # d4 = plain: no gain at all
     auc_gain, low, high = (float(x.strip("[],")) for x in rows["a"][0].split())
     assert 0.2 < low < auc_gain < high
+
+
+def test_only_the_networks_the_cache_lacks_are_predicted_and_then_kept(tmp_path, monkeypatch, capsys):
+    label, m_high = np.array([0, 0, 1, 1]), np.array([0, 0, 2e9, 3e10])
+    cache = tmp_path / "probs.npz"
+    np.savez(cache, **{"a|none": np.r_[0.1, 0.2, 0.3, 0.4], "a|d4": np.r_[0.1, 0.2, 0.3, 0.5]},
+             label=label, m_high=m_high)
+    opened, predicted = [], []
+    monkeypatch.setattr(tts.runs, "load_model", lambda run, compile: opened.append(run.name) or run.name)
+
+    def predict(model, config, data_dir, split, tta):
+        predicted.append((model, tta))
+        p = np.r_[0.0, 0.1, 0.9, 0.8] if tta == "none" else np.r_[0.0, 0.1, 0.95, 0.85]
+        return {"probs": np.c_[1 - p, p], "label": label, "m_high": m_high}
+
+    monkeypatch.setattr(tts, "predict_split", predict)
+    assert tts.main(["x/a", "x/b", "--data_dir", "-", "--cache", str(cache)]) == 0
+    assert opened == ["b"] and predicted == [("b", "none"), ("b", "d4")]
+    held = np.load(cache)
+    assert sorted(held.files) == ["a|d4", "a|none", "b|d4", "b|none", "label", "m_high"]
+    np.testing.assert_allclose(held["a|d4"], [0.1, 0.2, 0.3, 0.5])
+    np.testing.assert_allclose(held["b|d4"], [0.0, 0.1, 0.95, 0.85])
+    capsys.readouterr()
+    assert tts.main(["x/a", "x/b", "--data_dir", "-", "--cache", str(cache)]) == 0
+    assert opened == ["b"]  # a second run only prints
+
+    # Another split's images in the cache: refused, and the cache is left as it was.
+    other = tmp_path / "other.npz"
+    np.savez(other, **{"a|none": np.zeros(4), "a|d4": np.zeros(4)}, label=1 - label, m_high=m_high)
+    with pytest.raises(SystemExit, match="another split"):
+        tts.main(["x/a", "x/b", "--data_dir", "-", "--cache", str(other)])
+    assert sorted(np.load(other).files) == ["a|d4", "a|none", "label", "m_high"]
+
+
+def test_versus_is_each_network_and_the_mean_minus_the_reference(tmp_path, capsys):
+    rng = np.random.default_rng(1)
+    label = np.r_[np.zeros(200), np.ones(200)].astype(int)
+    m_high = np.r_[np.zeros(200), np.full(200, 2e9)]
+    ref = rng.uniform(size=400)
+    cache = tmp_path / "probs.npz"
+    np.savez(cache, **{"ref|none": ref, "ref|d4": ref, "same|none": ref, "same|d4": ref,
+                       "up|none": ref + 0.5 * label, "up|d4": ref + 0.5 * label},
+             label=label, m_high=m_high)
+    argv = ["x/ref", "x/same", "x/up", "--data_dir", "-", "--cache", str(cache), "--bootstrap", "40"]
+    assert tts.main([*argv, "--versus", "ref"]) == 0
+    out = capsys.readouterr().out.split("minus ref at the same tta")[1].splitlines()
+    rows = {line.split(" | ")[0][2:]: line.split(" | ")[1:] for line in out if line.startswith("| ")}
+    assert list(rows)[1:] == ["same, none", "up, none", "mean of 3, none", "same, d4", "up, d4", "mean of 3, d4"]
+    assert rows["same, d4"][:2] == ["+0.000 [+0.000, +0.000]", "+0.0 [+0.0, +0.0]"]
+    for name in ("up, none", "mean of 3, d4"):
+        auc_gain, low, high = (float(x.strip("[],")) for x in rows[name][0].split())
+        assert 0 < low < auc_gain < high
+    with pytest.raises(SystemExit):  # a reference that is not one of the networks
+        tts.main([*argv, "--versus", "nobody"])
