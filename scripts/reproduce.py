@@ -201,8 +201,20 @@ class Study:
             return False
 
     def restorable(self, config: str) -> bool:
-        """True when --carry's DIR/<config> holds a resume state and WORK no run of the config."""
-        return (self.carry / config / "run.json").is_file() and not self.run(config).exists()
+        """True when --carry's DIR/<config> holds a resume state of a fit on this builder version's
+        data and WORK no run of the config."""
+        return (self.carry / config / "run.json").is_file() and not self.run(config).exists() \
+            and self.stale_carry(config) is None
+
+    def stale_carry(self, config: str) -> str | None:
+        """What the fit kept in --carry's DIR/<config> was trained on ("builder 2.0.0 data") when
+        that is not this builder version's data, else None. Such a fit is not restored: resuming
+        it would continue training on other data."""
+        record = run_record(self.carry / config) if self.carry else {}
+        if not record or record.get("data_version") == VERSION:
+            return None
+        version = record.get("data_version")  # none: made before lens-fit recorded it
+        return f"builder {version} data" if version else "data of an unrecorded builder version"
 
     def restore(self, config: str) -> bool:
         """Puts the resume state kept in --carry's DIR/<config> into WORK/runs/<config> when WORK
@@ -447,7 +459,10 @@ def main(argv=None) -> int:
     logs = args.work / "logs"
     for config in args.configs if study.carry else []:
         kept = study.carry / config
-        if args.status and study.restorable(config):  # --status changes nothing
+        if study.stale_carry(config) and not study.run(config).exists():
+            print(f"{config}: the fit kept in {kept} was trained on {study.stale_carry(config)}, "
+                  f"not builder {VERSION}'s: it is not restored, and the fit starts again")
+        elif args.status and study.restorable(config):  # --status changes nothing
             print(f"{config}: a fit of {epochs_in(kept)} epochs is kept in {kept}; the study goes on from it")
         elif not args.status and study.restore(config):
             print(f"{config}: the fit kept in {kept} ({study.epochs_done(config)} epochs) goes on in "

@@ -295,3 +295,25 @@ def test_a_shipped_network_is_done_on_a_machine_without_its_run(tmp_path, capsys
     (tmp_path / "new" / "eval" / "nsub_p10" / "metrics.json").unlink()
     assert not study.shipped_done("nsub_p10")
     assert [s for _, s, _ in study.left(["nsub_p10"])] == ["fit", "evaluate", "ship"]
+
+
+def test_a_fit_kept_from_another_builder_version_is_not_restored(tmp_path):
+    """A carried fit on older data would go on training on new data: it starts again instead."""
+    carry = tmp_path / "carry"
+    kept = carry / "nsub_p01_dim"
+    kept.mkdir(parents=True)
+    study = reproduce.Study(tmp_path / "work", carry=carry)
+    for version, stale in ((None, "data of an unrecorded builder version"), ("2.0.0", "builder 2.0.0 data"),
+                           (reproduce.VERSION, None)):
+        record = {"status": "running", "args": {"epochs": 100}}
+        (kept / "run.json").write_text(json.dumps({**record, "data_version": version} if version else record))
+        assert study.stale_carry("nsub_p01_dim") == stale
+        assert study.restorable("nsub_p01_dim") is (stale is None)
+    (kept / "run.json").write_text(json.dumps({"status": "running", "data_version": "2.0.0"}))
+    assert not study.restore("nsub_p01_dim") and not study.run("nsub_p01_dim").exists()
+    cmd = [sys.executable, str(ROOT / "scripts" / "reproduce.py"), str(study.work), "--configs", "nsub_p01_dim",
+           "--carry", str(carry), "--status"]
+    result = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
+    assert result.returncode == 0, result.stderr
+    assert (f"nsub_p01_dim: the fit kept in {kept} was trained on builder 2.0.0 data, not builder "
+            f"{reproduce.VERSION}'s: it is not restored, and the fit starts again") in result.stdout
