@@ -147,7 +147,9 @@ def test_a_fit_run_is_not_resumed_by_the_cluster_loop(tiny_data_dir, tmp_path):
     cmd = fit_cmd(tiny_data_dir, out, "--epochs", "3", "--fine_tune_epochs", "0")
     record = fit.run_record(fit.make_parser().parse_args(cmd[3:]))
     (out / "backup").mkdir(parents=True)
-    (out / "run.json").write_text(json.dumps({"status": "running", "loop": "fit", "args": record}))
+    from lens_tfds.substructure.substructure_dataset_builder import Builder
+    (out / "run.json").write_text(json.dumps({"status": "running", "loop": "fit", "args": record,
+                                              "data_version": str(Builder.VERSION)}))
     proc = start(cmd, multiworker.local_cluster(1)[0])
     text = proc.communicate(timeout=120)[0]
     assert proc.returncode == 2, text[-2000:]

@@ -536,6 +536,10 @@ def test_resume_with_another_cut_or_data_version_is_refused(data_dir, tmp_path, 
     (out / "run.json").write_text(json.dumps({"status": "running", "args": vars(args), "data_version": "0.0.1"}))
     err = run_main_expecting_error(fit_argv(data_dir, out, "--min_train_m_high", "1e9"), capsys)
     assert f"trained on builder 0.0.1 data, and the data is now {builder_version()}" in err
+    # A run that records no version was made before lens-fit recorded it: on older data.
+    (out / "run.json").write_text(json.dumps({"status": "running", "args": vars(args)}))
+    err = run_main_expecting_error(fit_argv(data_dir, out, "--min_train_m_high", "1e9"), capsys)
+    assert f"trained on unrecorded builder data, and the data is now {builder_version()}" in err
 
 
 @pytest.mark.parametrize("value, message", [

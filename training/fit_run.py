@@ -122,9 +122,11 @@ def prepare_run_folder(args: argparse.Namespace, loop: str = "fit",
         if diff:
             shown = ", ".join(f"{k}={stored[k]!r} (now {record[k]!r})" for k in diff)
             raise UsageError(f"{out} holds a different run ({shown}); use another --out")
-        if data_version and old.get("data_version", data_version) != data_version:
-            raise UsageError(f"{out} holds a run trained on builder {old['data_version']} data, and "
-                             f"the data is now {data_version}; use another --out")
+        if data_version and old.get("data_version") != data_version:
+            # A run that records none predates the recording, so its data too (before 3.0.0).
+            was = f"builder {old['data_version']}" if old.get("data_version") else "unrecorded builder"
+            raise UsageError(f"{out} holds a run trained on {was} data, and the data is now "
+                             f"{data_version}; use another --out")
         started = old.get("loop", "fit")
         if started != loop and os.path.isdir(os.path.join(out, BACKUP_DIR)):
             how = "without TF_CONFIG" if started == "fit" else "with TF_CONFIG"
