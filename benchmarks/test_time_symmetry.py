@@ -36,6 +36,7 @@ def outputs(run_dirs, labels, config, data_dir, split, cache) -> tuple[dict, dic
     (what it held besides included)."""
     held = dict(np.load(cache)) if cache and Path(cache).is_file() else {}
     probs, truth = {}, ({"label": held["label"], "m_high": held["m_high"]} if held else None)
+    predicted = False
     for run, label in zip(run_dirs, labels):
         if all(f"{label}|{tta}" in held for tta in TTA_CHOICES):
             probs.update({(label, tta): held[f"{label}|{tta}"] for tta in TTA_CHOICES})
@@ -46,9 +47,10 @@ def outputs(run_dirs, labels, config, data_dir, split, cache) -> tuple[dict, dic
             if truth is not None and not np.array_equal(truth["label"], data["label"]):
                 raise SystemExit(f"error: {cache} holds another split's images than {split}")
             probs[(label, tta)] = data["probs"][:, 1]
+            predicted = True
             truth = truth or {"label": data["label"], "m_high": data["m_high"]}
             print(f"  {label} {tta}: done", file=sys.stderr, flush=True)
-    if cache and any(f"{label}|{tta}" not in held for label, tta in probs):
+    if cache and predicted:
         held.update({"|".join(k): v for k, v in probs.items()}, **truth)
         np.savez(cache, **held)
     return probs, truth

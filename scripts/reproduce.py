@@ -459,8 +459,9 @@ def main(argv=None) -> int:
     logs = args.work / "logs"
     for config in args.configs if study.carry else []:
         kept = study.carry / config
-        if study.stale_carry(config) and not study.run(config).exists():
-            print(f"{config}: the fit kept in {kept} was trained on {study.stale_carry(config)}, "
+        stale = study.stale_carry(config)
+        if stale and not study.run(config).exists():
+            print(f"{config}: the fit kept in {kept} was trained on {stale}, "
                   f"not builder {VERSION}'s: it is not restored, and the fit starts again")
         elif args.status and study.restorable(config):  # --status changes nothing
             print(f"{config}: a fit of {epochs_in(kept)} epochs is kept in {kept}; the study goes on from it")
