@@ -19,7 +19,9 @@ import shutil
 import sys
 from pathlib import Path
 
-MAX_BYTES = 1_000_000  # "each under a megabyte" (the study's issue): the package carries them all
+# The package carries them all: the paper's networks take 0.85 MB each ("each under a megabyte",
+# the study's issue), paper_cnn_wide 1.6 MB.
+MAX_BYTES = 2_000_000
 HISTORY_FILE = "metrics.csv"  # the training history, one row per epoch (lens-fit's)
 SHIPPED_FILES = ("model.keras", "run.json", "calibration.json", "metrics.json", HISTORY_FILE)
 

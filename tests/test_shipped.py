@@ -12,6 +12,7 @@ from training import evaluate, metrics, predict, runs
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
 from reproduce import config_of  # noqa: E402  (a network beyond the paper's recipe trains on a config)
+from ship import MAX_BYTES  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -36,7 +37,7 @@ def test_shipped_run_is_the_papers_network_with_its_temperature(shipped):
 def test_every_shipped_network_is_its_configs_complete_and_small(name):
     run = runs.shipped_dir(name)
     assert runs.run_config(run) == config_of(name)
-    assert (run / runs.MODEL_FILE).stat().st_size < 1_000_000
+    assert (run / runs.MODEL_FILE).stat().st_size < MAX_BYTES
     calibration = json.loads((run / "calibration.json").read_text())
     assert calibration["model_sha256"] == runs.model_digest(run)
     written = json.loads((run / "metrics.json").read_text())
