@@ -33,11 +33,21 @@ from training.symmetry import TTA_CHOICES  # noqa: E402
 def outputs(run_dirs, labels, config, data_dir, split, cache) -> tuple[dict, dict]:
     """({(label, tta): p_substructure (N,)}, truth {"label", "m_high"}). A network whose outputs
     `cache` holds is read from there; the others are predicted, and the cache then keeps them all
-    (what it held besides included)."""
+    (what it held besides included), with the model.keras digest of each RUN that exists. A label
+    whose cached outputs are another network's (another digest) is refused; a RUN that is gone is
+    read from the cache alone."""
     held = dict(np.load(cache)) if cache and Path(cache).is_file() else {}
     probs, truth = {}, ({"label": held["label"], "m_high": held["m_high"]} if held else None)
-    predicted = False
+    changed = False
     for run, label in zip(run_dirs, labels):
+        digest = runs.model_digest(run) if (Path(run) / runs.MODEL_FILE).is_file() else None
+        kept = held.get(f"{label}|sha256")
+        if digest and kept is not None and str(kept) != digest:
+            raise SystemExit(f"error: {cache} holds the outputs of another network as {label!r} "
+                             f"(model.keras sha256 {str(kept)[:12]}..., {run}'s is {digest[:12]}...); "
+                             "give it another --labels name")
+        if digest and kept is None:
+            held[f"{label}|sha256"], changed = np.array(digest), True
         if all(f"{label}|{tta}" in held for tta in TTA_CHOICES):
             probs.update({(label, tta): held[f"{label}|{tta}"] for tta in TTA_CHOICES})
             continue
@@ -47,10 +57,10 @@ def outputs(run_dirs, labels, config, data_dir, split, cache) -> tuple[dict, dic
             if truth is not None and not np.array_equal(truth["label"], data["label"]):
                 raise SystemExit(f"error: {cache} holds another split's images than {split}")
             probs[(label, tta)] = data["probs"][:, 1]
-            predicted = True
+            changed = True
             truth = truth or {"label": data["label"], "m_high": data["m_high"]}
             print(f"  {label} {tta}: done", file=sys.stderr, flush=True)
-    if cache and predicted:
+    if cache and changed:
         held.update({"|".join(k): v for k, v in probs.items()}, **truth)
         np.savez(cache, **held)
     return probs, truth

@@ -64,7 +64,7 @@ def test_only_the_networks_the_cache_lacks_are_predicted_and_then_kept(tmp_path,
     assert tts.main(["x/a", "x/b", "--data_dir", "-", "--cache", str(cache)]) == 0
     assert opened == ["b"] and predicted == [("b", "none"), ("b", "d4")]
     held = np.load(cache)
-    assert sorted(held.files) == ["a|d4", "a|none", "b|d4", "b|none", "label", "m_high"]
+    assert sorted(held.files) == ["a|d4", "a|none", "b|d4", "b|none", "label", "m_high"]  # x/ holds no models
     np.testing.assert_allclose(held["a|d4"], [0.1, 0.2, 0.3, 0.5])
     np.testing.assert_allclose(held["b|d4"], [0.0, 0.1, 0.95, 0.85])
     capsys.readouterr()
@@ -77,6 +77,22 @@ def test_only_the_networks_the_cache_lacks_are_predicted_and_then_kept(tmp_path,
     with pytest.raises(SystemExit, match="another split"):
         tts.main(["x/a", "x/b", "--data_dir", "-", "--cache", str(other)])
     assert sorted(np.load(other).files) == ["a|d4", "a|none", "label", "m_high"]
+
+
+def test_a_cached_label_of_another_network_is_refused(tmp_path, capsys):
+    label, m_high = np.array([0, 1]), np.array([0, 2e9])
+    run = tmp_path / "a"
+    run.mkdir()
+    (run / "model.keras").write_bytes(b"one network")
+    cache = tmp_path / "probs.npz"
+    np.savez(cache, **{"a|none": np.r_[0.1, 0.9], "a|d4": np.r_[0.1, 0.8]}, label=label, m_high=m_high)
+    # A cache from before digests were kept is trusted, and then keeps the network's digest.
+    assert tts.main([str(run), "--data_dir", "-", "--cache", str(cache)]) == 0
+    assert str(np.load(cache)["a|sha256"]) == tts.runs.model_digest(run)
+    (run / "model.keras").write_bytes(b"another network")
+    with pytest.raises(SystemExit, match="outputs of another network as 'a'"):
+        tts.main([str(run), "--data_dir", "-", "--cache", str(cache)])
+    capsys.readouterr()
 
 
 def test_versus_is_each_network_and_the_mean_minus_the_reference(tmp_path, capsys):
