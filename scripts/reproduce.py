@@ -47,12 +47,13 @@ PAPER_CONFIGS = ["single_p01", "single_p10", "single_p33", "nsub_p01", "nsub_p10
 CONFIGS = PAPER_CONFIGS + ["nsub_p01_dim"]
 # Networks beyond the paper's recipe: name -> (the config it trains on, the lens-fit arguments of its
 # recipe). Its build is its config's; its run, evaluation and shipped folder are the name's.
-# docs/experiments/recipe_search.md; the wide one leads when scored over the 8 views
-# (docs/experiments/test_time_symmetry.md)
-RECIPES = {"nsub_p01_best": ("nsub_p01", {"min_train_m_high": 1e9}),
-           "nsub_p01_wide": ("nsub_p01", {"min_train_m_high": 1e9, "model": "paper_cnn_wide"})}
+# The cut alone (docs/experiments/recipe_search.md), and the cut with 32 channels, the strongest
+# (docs/RESULTS.md, "Beyond the paper's recipe").
+RECIPES = {"nsub_p01_cut": ("nsub_p01", {"min_train_m_high": 1e9}),
+           "nsub_p01_best": ("nsub_p01", {"min_train_m_high": 1e9, "model": "paper_cnn_wide"})}
 NETWORKS = CONFIGS + list(RECIPES)
-PAPER_RECIPE = {"min_train_m_high": None}  # a config's own network: every positive
+# A config's own network: every positive, the paper's network (lens-fit's defaults).
+PAPER_RECIPE = {"min_train_m_high": None, "model": "paper_cnn"}
 VERSION = str(Builder.VERSION)  # a build, fit or evaluation of another builder version is not done
 TRAIN_EXAMPLES = 80_000
 SCHEDULE = (100, 30)  # lens-fit's default schedule, the paper's: 100 epochs + up to 30
@@ -83,12 +84,13 @@ def config_of(network: str) -> str:
 
 def recipe(network: str) -> dict:
     """Returns the lens-fit arguments (run.json's names and values) that make a network's recipe."""
-    return RECIPES[network][1] if network in RECIPES else PAPER_RECIPE
+    return {**PAPER_RECIPE, **RECIPES[network][1]} if network in RECIPES else PAPER_RECIPE
 
 
 def recipe_args(network: str) -> list[str]:
-    """Returns the lens-fit arguments of a network's recipe (none for the paper's)."""
-    return [a for k, v in recipe(network).items() if v is not None
+    """Returns the lens-fit arguments of a network's recipe that differ from lens-fit's defaults
+    (none for the paper's)."""
+    return [a for k, v in recipe(network).items() if v != PAPER_RECIPE[k]
             for a in (f"--{k}", f"{v:g}" if isinstance(v, float) else str(v))]
 
 
@@ -143,7 +145,9 @@ class Study:
         if recorded != self.schedule:
             return (f"a run of {recorded[0]} + {recorded[1]} epochs, not the study's "
                     f"{self.schedule[0]} + {self.schedule[1]}")
-        other = {k: args.get(k) for k, v in recipe(network).items() if args.get(k) != v}
+        # An argument a record lacks was made before lens-fit had it: the run had its default.
+        other = {k: args.get(k, PAPER_RECIPE[k]) for k, v in recipe(network).items()
+                 if args.get(k, PAPER_RECIPE[k]) != v}
         if other:
             shown = ", ".join(f"{k}={v}" for k, v in other.items())
             return f"a run with {shown}, not the recipe of {network} ({' '.join(recipe_args(network)) or 'the paper'})"

@@ -145,7 +145,7 @@ def test_a_run_of_another_schedule_is_reported_and_left_alone(tmp_path, capsys):
 
 def test_a_recipe_network_trains_on_its_config_with_its_recipe(tmp_path, capsys, monkeypatch):
     """nsub_p01_best: nsub_p01's build (made once), its own run with its recipe's lens-fit arguments;
-    a run without the recipe is another network, and so is a config's run with it."""
+    a run without the whole recipe is another network, and so is a config's run with it."""
     study = reproduce.Study(tmp_path)
     assert [(c, s) for c, s, _ in study.left(["nsub_p01", "nsub_p01_best"])] == [
         ("nsub_p01", "build"), ("nsub_p01", "fit"), ("nsub_p01", "evaluate"),
@@ -153,24 +153,26 @@ def test_a_recipe_network_trains_on_its_config_with_its_recipe(tmp_path, capsys,
     fake_done(tmp_path, "nsub_p01")
     ran = []
     monkeypatch.setattr(reproduce, "run_logged", lambda cmd, log, progress=None, every=60.0: ran.append(cmd))
-    reproduce_main(capsys, tmp_path, "--configs", "nsub_p01_best", "--fit_args", "--xla")
-    assert ran[0] == ["lens-fit", "--config", "nsub_p01", "--data_dir", str(tmp_path / "data"), "--out",
-                      str(tmp_path / "runs" / "nsub_p01_best"), "--min_train_m_high", "1e+09", "--xla"]
+    reproduce_main(capsys, tmp_path, "--configs", "nsub_p01_best", "nsub_p01_cut", "--fit_args", "--xla")
+    out = ["--out", str(tmp_path / "runs" / "nsub_p01_best")]
+    assert ran[0] == ["lens-fit", "--config", "nsub_p01", "--data_dir", str(tmp_path / "data"), *out,
+                      "--min_train_m_high", "1e+09", "--model", "paper_cnn_wide", "--xla"]
     assert ran[1][:3] == ["lens-evaluate", "--model_dir", str(tmp_path / "runs" / "nsub_p01_best")]
+    assert ran[2][-4:] == [str(tmp_path / "runs" / "nsub_p01_cut"), "--min_train_m_high", "1e+09", "--xla"]
 
-    args = {"epochs": reproduce.SCHEDULE[0], "fine_tune_epochs": reproduce.SCHEDULE[1]}
+    args = {"epochs": reproduce.SCHEDULE[0], "fine_tune_epochs": reproduce.SCHEDULE[1], "model": "paper_cnn"}
     best = tmp_path / "runs" / "nsub_p01_best"
     best.mkdir(parents=True)
     (best / "run.json").write_text(json.dumps({"status": "finished", "data_version": reproduce.VERSION,
-                                               "args": {**args, "min_train_m_high": None}}))
-    assert study.other_run("nsub_p01_best") == ("a run with min_train_m_high=None, not the recipe of "
-                                                "nsub_p01_best (--min_train_m_high 1e+09)")
-    (best / "run.json").write_text(json.dumps({"status": "finished", "data_version": reproduce.VERSION,
                                                "args": {**args, "min_train_m_high": 1e9}}))
+    assert study.other_run("nsub_p01_best") == ("a run with model=paper_cnn, not the recipe of "
+                                                "nsub_p01_best (--min_train_m_high 1e+09 --model paper_cnn_wide)")
+    (best / "run.json").write_text(json.dumps({"status": "finished", "data_version": reproduce.VERSION,
+                                               "args": {**args, "min_train_m_high": 1e9, "model": "paper_cnn_wide"}}))
     assert study.other_run("nsub_p01_best") is None and study.fit_done("nsub_p01_best")
     (tmp_path / "runs" / "nsub_p01" / "run.json").write_text((best / "run.json").read_text())
-    assert study.other_run("nsub_p01") == ("a run with min_train_m_high=1000000000.0, not the recipe "
-                                           "of nsub_p01 (the paper)")
+    assert study.other_run("nsub_p01") == ("a run with min_train_m_high=1000000000.0, model=paper_cnn_wide, "
+                                           "not the recipe of nsub_p01 (the paper)")
 
 
 def test_with_ship_a_network_is_shipped_once_its_run_is_done(tmp_path, capsys):
