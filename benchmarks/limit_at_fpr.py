@@ -1,6 +1,6 @@
 """The marginal limit in the networks' units: TPR at a fixed FPR of two reference observers.
 
-    python benchmarks/limit_at_fpr.py EVAL/metrics.json [--fpr 0.1 0.2]
+    python benchmarks/limit_at_fpr.py EVAL/metrics.json [--fpr 0.1 0.2] [--network OTHER/metrics.json]
 
 EVAL is a `lens-evaluate --limit N` evaluation: per substructure image, delta_chi2_marginal is
 the chi^2 that no smooth lens and source explain (`lens_tfds.observer`). With Gaussian noise of
@@ -17,8 +17,8 @@ the variance the fit uses, that is the noncentrality lambda of each reference te
 Both are linear-model approximations around the fit and ignore the search over positions that a
 real subhalo detector makes (the look-elsewhere effect), so the first is above any detector. Per
 m_high bin it prints the mean TPR of each over the limit's images and the network's TPR at the
-same FPR on the whole split (from the same metrics.json), side by side, with the bin's median
-delta_chi2_marginal.
+same FPR on the whole split (from the same metrics.json, or from `--network`'s: another network's
+evaluation of the same split), side by side, with the bin's median delta_chi2_marginal.
 """
 from __future__ import annotations
 
@@ -47,10 +47,22 @@ def goodness_of_fit_tpr(lam, fpr: float, dof: int = DOF) -> np.ndarray:
     return np.where(lam > 0, stats.ncx2.sf(stats.chi2.isf(fpr, dof), dof, np.maximum(lam, 1e-12)), fpr)
 
 
-def table(metrics: dict, fprs: list[float]) -> str:
+def same_split(metrics: dict, network: dict) -> None:
+    """Raises ValueError unless `network` evaluates the split whose limit `metrics` holds."""
+    keys = ("config", "split", "n", "data_version")
+    if any(metrics.get(k) != network.get(k) for k in keys):
+        shown = ", ".join(f"{k} {metrics.get(k)} / {network.get(k)}" for k in keys)
+        raise ValueError(f"--network evaluates another split than the limit's ({shown})")
+
+
+def table(metrics: dict, fprs: list[float], network: dict | None = None) -> str:
+    """The markdown table of the limit in `metrics` beside the network of `network` (default: the
+    network of `metrics` itself)."""
     limit = metrics.get("limit")
     if not limit or not limit.get("examples"):
         raise ValueError("the metrics.json holds no limit examples: evaluate with lens-evaluate --limit N")
+    if network is not None:
+        same_split(metrics, network)
     ex = limit["examples"]
     m = np.array([e["m_high"] for e in ex], np.float64)
     lam = np.array([e["delta_chi2_marginal"] for e in ex], np.float64)
@@ -60,7 +72,7 @@ def table(metrics: dict, fprs: list[float]) -> str:
              f"| m_high bin | limit n | median delta_chi2_marginal | {head} |",
              "|---|---|---|" + "---|---|---|" * len(fprs)]
     edges = [b["m_low"] for b in limit["bins"]] + [limit["bins"][-1]["m_high"]]
-    for (low, high, inside), net in zip(bin_masks(m, edges), metrics["substructure_bins"]):
+    for (low, high, inside), net in zip(bin_masks(m, edges), (network or metrics)["substructure_bins"]):
         cells = [f"{np.median(lam[inside]):.0f}" if inside.any() else "-"]
         for f in fprs:
             rate = (net.get("tpr_at_fpr") or {}).get(f"{f:g}")
@@ -78,10 +90,12 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("metrics", metavar="METRICS_JSON")
     parser.add_argument("--fpr", type=float, nargs="+", default=[0.1, 0.2])
+    parser.add_argument("--network", metavar="METRICS_JSON", default=None,
+                        help="the network's columns from this evaluation of the same split instead")
     args = parser.parse_args(argv)
     try:
-        with open(args.metrics) as f:
-            print(table(json.load(f), args.fpr))
+        network = json.loads(Path(args.network).read_text()) if args.network else None
+        print(table(json.loads(Path(args.metrics).read_text()), args.fpr, network))
     except (OSError, ValueError, KeyError) as err:
         print(f"limit_at_fpr: {args.metrics}: {err}", file=sys.stderr)
         return 1

@@ -46,6 +46,15 @@ def test_the_table_puts_both_observers_beside_the_network(tmp_path, capsys):
     lines = capsys.readouterr().out.splitlines()
     assert lines[-2] == "| 1e+09 - 5e+09 | 2 | 5000 | 55.0 | 55.0 | 25.0 |"  # the mean of 0.1 and 1
     assert lines[-1] == "| 5e+09 - 1e+10 | 0 | - | - | - | 50.0 |"
+    # Another network's evaluation of the same split: its columns beside the same limit.
+    other = tmp_path / "other.json"
+    other.write_text(json.dumps({"substructure_bins": [{"tpr_at_fpr": {"0.1": 0.75}}, {"tpr_at_fpr": {"0.1": 0.9}}]}))
+    assert limit_at_fpr.main([str(path), "--fpr", "0.1", "--network", str(other)]) == 0
+    assert capsys.readouterr().out.splitlines()[-2:] == ["| 1e+09 - 5e+09 | 2 | 5000 | 55.0 | 55.0 | 75.0 |",
+                                                         "| 5e+09 - 1e+10 | 0 | - | - | - | 90.0 |"]
+    other.write_text(json.dumps({"split": "validation", "substructure_bins": []}))
+    assert limit_at_fpr.main([str(path), "--network", str(other)]) == 1
+    assert "another split than the limit's (config None / None, split None / validation" in capsys.readouterr().err
     path.write_text(json.dumps({"substructure_bins": []}))
     assert limit_at_fpr.main([str(path)]) == 1
     assert "lens-evaluate --limit N" in capsys.readouterr().err
