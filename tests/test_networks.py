@@ -25,6 +25,8 @@ def test_list_shows_every_shipped_network_with_its_test_metrics():
     assert runs.DEFAULT_SHIPPED in names
     lines = result.stdout.splitlines()[1:]
     assert [line.split()[0] for line in lines] == names
+    split = result.stdout.splitlines()[0].index("split")  # the columns line up under their heads
+    assert all(line[split:split + 5] == "test " for line in lines)
     metrics = json.loads((runs.shipped_dir(runs.DEFAULT_SHIPPED) / "metrics.json").read_text())
     default = next(line for line in lines if line.startswith(runs.DEFAULT_SHIPPED + " "))
     fields = default.split()

@@ -292,12 +292,12 @@ def print_networks() -> None:
     if not names:
         print("no networks are shipped with this package")
         return
-    print(f"{'network':<16} {'config':<16} {'model':<12} {'split':<6} {'n':>6} {'accuracy':>8} "
+    print(f"{'network':<16} {'config':<16} {'model':<16} {'split':<6} {'n':>6} {'accuracy':>8} "
           f"{'AUC':>6} {'macro-only':>10} {'trained on':>10} {'evaluated on':>12}")
     for name in names:
         s = runs.network_summary(name)
         default = "  (default)" if name == runs.DEFAULT_SHIPPED else ""
-        print(f"{name:<16} {s['config'] or 'n/a':<16} {s['model'] or 'n/a':<12} "
+        print(f"{name:<16} {s['config'] or 'n/a':<16} {s['model'] or 'n/a':<16} "
               f"{s['split'] or 'n/a':<6} {s['n'] if s['n'] is not None else 'n/a':>6} "
               f"{fmt(s['accuracy']):>8} {fmt(s['roc_auc']):>6} {fmt(s['macro_only']):>10} "
               f"{s['trained_data_version'] or '-':>10} {s['evaluated_data_version'] or '-':>12}{default}")
