@@ -55,16 +55,17 @@ def _rates_head(keys) -> str:
 def tables(metrics: dict) -> str:
     """The markdown block of one metrics.json."""
     mo = metrics["macro_only"]
-    lines = [f"Test split: {metrics['n']} images. Overall accuracy {_pct(metrics['accuracy'])}%, "
+    split = metrics.get("split", "test")  # evaluations before the split was recorded were of test
+    lines = [f"{split.capitalize()} split: {metrics['n']} images. Overall accuracy {_pct(metrics['accuracy'])}%, "
              f"ROC AUC {metrics['roc_auc']:.3f}; macro-only images {_pct(mo['accuracy'])}% "
              f"({mo['n']} images, {_interval(mo.get('ci'))})."]
     cal = metrics.get("calibration")
     if cal:
         lines.append(f"Temperature fitted on validation: T = {cal['temperature']:.3f}; expected calibration "
-                     f"error on test {cal['ece_raw']:.4f} raw, {cal['ece_calibrated']:.4f} calibrated.")
+                     f"error on {split} {cal['ece_raw']:.4f} raw, {cal['ece_calibrated']:.4f} calibrated.")
     blind = metrics.get("blind")  # absent from evaluations before it was counted
     if blind:
-        lines.append(f"Blind to {blind['n']} test images ({blind['macro_only']} macro-only, "
+        lines.append(f"Blind to {blind['n']} {split} images ({blind['macro_only']} macro-only, "
                      f"{blind['substructure']} with substructure): a whole dense layer off, one "
                      "constant p for all of them.")
     keys = _fprs(metrics)

@@ -55,6 +55,10 @@ def test_the_limit_is_tabled_beside_the_network_per_mass_and_per_evidence_bin():
     metrics["blind"] = {"n": 3, "macro_only": 1, "substructure": 2}
     assert ("Blind to 3 test images (1 macro-only, 2 with substructure): a whole dense layer off, "
             "one constant p for all of them.") in results_tables.tables(metrics).splitlines()
+    assert results_tables.tables(metrics).startswith("Test split: 8 images. Overall accuracy 62.5%")
+    metrics["split"] = "validation"  # each line names the split evaluated
+    assert results_tables.tables(metrics).startswith("Validation split: 8 images.")
+    assert "Blind to 3 validation images" in results_tables.tables(metrics)
 
 
 def test_evaluations_side_by_side_are_named_by_their_folders(tmp_path, capsys):
