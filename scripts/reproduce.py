@@ -146,8 +146,9 @@ class Study:
             return (f"a run of {recorded[0]} + {recorded[1]} epochs, not the study's "
                     f"{self.schedule[0]} + {self.schedule[1]}")
         # An argument a record lacks was made before lens-fit had it: the run had its default.
-        other = {k: args.get(k, PAPER_RECIPE[k]) for k, v in recipe(network).items()
-                 if args.get(k, PAPER_RECIPE[k]) != v}
+        want = recipe(network)
+        recorded = {k: args.get(k, PAPER_RECIPE[k]) for k in want}
+        other = {k: v for k, v in recorded.items() if v != want[k]}
         if other:
             shown = ", ".join(f"{k}={v}" for k, v in other.items())
             return f"a run with {shown}, not the recipe of {network} ({' '.join(recipe_args(network)) or 'the paper'})"
