@@ -4,6 +4,7 @@
     python scripts/results_tables.py --side_by_side eval/nsub_p01/metrics.json eval/nsub_p33/metrics.json
     python scripts/results_tables.py --runs runs/a runs/b     # training curves side by side
     python scripts/results_tables.py --paper WORK/eval        # the paper's statements, judged
+    python scripts/results_tables.py --overview training/shipped  # one row per network of the study
 
 For each file: overall accuracy, ROC AUC, macro-only accuracy, calibration, then one table per
 m_high bin and one per ideal-observer delta_chi2 bin (accuracy %, 95% Wilson interval, TPR at
@@ -139,6 +140,37 @@ def side_by_side(named: dict) -> str:
     return "\n".join(lines)
 
 
+def overview(folder: str, configs) -> str:
+    """The markdown table of the study's networks in FOLDER (FOLDER/<config>/metrics.json, with
+    run.json beside it where there is one), one row per config of CONFIGS found there: the builder
+    versions it was trained and evaluated on ("unrecorded" for records made before builder 3.0.0,
+    which added the key), test AUC, macro-only accuracy % and, per m_high bin, accuracy % at the
+    threshold / TPR % at FPR 10%."""
+    rows = []
+    for config in configs:
+        path = os.path.join(folder, config)
+        if not os.path.exists(os.path.join(path, "metrics.json")):
+            continue
+        with open(os.path.join(path, "metrics.json")) as f:
+            m = json.load(f)
+        run = {}
+        if os.path.exists(os.path.join(path, "run.json")):
+            with open(os.path.join(path, "run.json")) as f:
+                run = json.load(f)
+        rows.append((config, run.get("data_version", "unrecorded"), m.get("data_version", "unrecorded"), m))
+    if not rows:
+        raise ValueError(f"no <config>/metrics.json of the study's configs in {folder}")
+    bins = " | ".join(_mass(b) for b in rows[0][3]["substructure_bins"])
+    lines = [f"| config | trained on | evaluated on | test AUC | macro-only % | {bins} |",
+             "|---" * (5 + len(rows[0][3]["substructure_bins"])) + "|"]
+    for config, trained, evaluated, m in rows:
+        cells = " | ".join(f"{_pct(b['accuracy'])} / {_pct((b.get('tpr_at_fpr') or {}).get('0.1'))}"
+                           for b in m["substructure_bins"])
+        lines.append(f"| {config} | {trained} | {evaluated} | {m['roc_auc']:.3f} | "
+                     f"{_pct(m['macro_only']['accuracy'])} | {cells} |")
+    return "\n".join(lines)
+
+
 def curves(runs: list[str]) -> str:
     """The markdown table of validation accuracy and loss per epoch of several lens-fit runs
     (their metrics.csv), over the epochs that all of them have finished."""
@@ -166,7 +198,16 @@ def main(argv=None) -> int:
                         help="one table of the metrics files side by side, each named by its folder")
     parser.add_argument("--paper", metavar="EVAL", help="the study's evaluations (EVAL/<config>/metrics.json, "
                         "as scripts/reproduce.sh writes them): the paper's statements beside them")
+    parser.add_argument("--overview", metavar="DIR", help="the study's networks in DIR (DIR/<config>/metrics.json, "
+                        "as in training/shipped): one row each, with the builder versions they were trained and "
+                        "evaluated on")
     args = parser.parse_args(argv)
+    if args.overview:
+        try:
+            print(overview(args.overview, reproduce.CONFIGS))
+        except (OSError, KeyError, ValueError) as err:
+            print(f"results_tables: {err}", file=sys.stderr)
+            return 1
     if args.paper:
         try:
             print(paper_statements.table(functools.partial(paper_statements.study_metrics, args.paper),

@@ -85,3 +85,28 @@ def test_evaluations_side_by_side_are_named_by_their_folders(tmp_path, capsys):
     assert lines[8:] == ["| 1e+10 - 5e+10 | 3 | 66.7 | - |"]
     assert results_tables.main(["--side_by_side", files[0], files[0]]) == 1  # two columns, one name
     assert "distinct names" in capsys.readouterr().err
+
+
+def test_the_overview_has_one_row_per_network_with_its_builder_versions(tmp_path, capsys):
+    def metrics(auc, version=None):
+        m = {"roc_auc": auc, "macro_only": {"n": 4, "accuracy": 0.75},
+             "substructure_bins": [{"m_low": 1e9, "m_high": 5e9, "n": 4, "accuracy": 0.5,
+                                    "tpr_at_fpr": {"0.1": 0.25}}]}
+        return {**m, "data_version": version} if version else m
+
+    for name, m, run in (("nsub_p33", metrics(0.6), {}), ("single_p01", metrics(0.7, "3.0.0"), None),
+                         ("nsub_p01", metrics(0.8, "3.0.0"), {"data_version": "3.0.0"}),
+                         ("not_a_config", metrics(0.9), {})):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "metrics.json").write_text(json.dumps(m))
+        if run is not None:
+            (tmp_path / name / "run.json").write_text(json.dumps(run))
+    assert results_tables.main(["--overview", str(tmp_path)]) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert lines[0] == "| config | trained on | evaluated on | test AUC | macro-only % | 1e+09 - 5e+09 |"
+    assert lines[2:] == [  # in the study's order; a network kept from 2.0.0 and re-evaluated shows it
+        "| single_p01 | unrecorded | 3.0.0 | 0.700 | 75.0 | 50.0 / 25.0 |",
+        "| nsub_p01 | 3.0.0 | 3.0.0 | 0.800 | 75.0 | 50.0 / 25.0 |",
+        "| nsub_p33 | unrecorded | unrecorded | 0.600 | 75.0 | 50.0 / 25.0 |"]
+    assert results_tables.main(["--overview", str(tmp_path / "nsub_p01")]) == 1  # no config inside
+    assert "no <config>/metrics.json" in capsys.readouterr().err
