@@ -1,7 +1,8 @@
 """The paper's statements about its Fig. 4 (section III), each judged on the study's metrics.json.
 
 `results_tables.py --paper EVAL` prints them: one row per statement, with the numbers it rests on
-and yes / **no** / pending (a config not yet evaluated). The paper gives no numbers for these
+and yes / **no** / pending (a config not yet evaluated, or the configs evaluated on different
+builder versions: their images differ, so they are not compared). The paper gives no numbers for these
 statements, so each one is judged by a rule written beside it here.
 """
 from __future__ import annotations
@@ -83,6 +84,13 @@ def statements(load: Callable[[str], dict | None]) -> list[tuple[str, str, str]]
             rows.append((statement, measured, "pending: " + ", ".join(missing) + " not evaluated"))
             return
         measured, ok = judge(*found.values())
+        versions = {}
+        for c, m in found.items():  # metrics made before builder 3.0.0 carry no data_version
+            versions.setdefault(m.get("data_version", "unrecorded"), []).append(c)
+        if len(versions) > 1:
+            rows.append((statement, measured, "pending: evaluated on different builders, " + "; ".join(
+                f"{v} ({', '.join(cs)})" for v, cs in versions.items())))
+            return
         rows.append((statement, measured, _verdict(ok)))
 
     def below_1e9(m):

@@ -82,6 +82,23 @@ def test_a_config_not_evaluated_leaves_its_statements_pending():
         "nsub_p01, nsub_p33: 95.0 (92.0 - 98.0) / 93.0 (90.0 - 96.0)"
 
 
+def test_configs_evaluated_on_different_builders_are_not_compared():
+    study = agreeing()
+    for config in ("nsub_p01", "nsub_p10", "single_p01"):
+        study[config]["data_version"] = "3.0.0"  # the rest were evaluated before the key existed
+    rows = {s: (m, v) for s, m, v in paper_statements.statements(study.get)}
+    top = "nsub: the top bin the same at all three noise levels, 1 / 10 / 33% (95% intervals overlap)"
+    assert rows[top] == ("95.0 (92.0 - 98.0) / 94.0 (91.0 - 97.0) / 93.0 (90.0 - 96.0)",
+                         "pending: evaluated on different builders, 3.0.0 (nsub_p01, nsub_p10); "
+                         "unrecorded (nsub_p33)")
+    assert rows["nsub_p01: >= 75% from (0.5 - 1) x 1e10 M_sun up"][1] == "yes"  # one config: one builder
+    assert rows["1% noise: single, nsub and fsub very similar (within 10 points in every bin shown)"][1] == \
+        "pending: evaluated on different builders, 3.0.0 (single_p01, nsub_p01); unrecorded (fsub_p01)"
+    study["fsub_p01"]["data_version"] = "3.0.0"
+    assert dict((s, v) for s, _, v in paper_statements.statements(study.get))[
+        "1% noise: single, nsub and fsub very similar (within 10 points in every bin shown)"] == "yes"
+
+
 def test_results_tables_reads_the_study_and_refuses_a_stand_in(tmp_path, capsys):
     for config, metrics in agreeing().items():
         (tmp_path / config).mkdir()
