@@ -198,7 +198,8 @@ def failures(load: Callable[[str], dict | None], configs: list[str]) -> list[tup
 
 
 def table(load: Callable[[str], dict | None], configs: list[str]) -> str:
-    """The markdown table of `statements(load)`, then the networks of `configs` at chance."""
+    """The markdown table of `statements(load)`, then the networks of `configs` at chance, then the
+    builder versions the evaluated ones were evaluated on."""
     load = functools.cache(load)  # each config's metrics.json read once, not once a statement
     lines = ["| paper's statement (section III) | measured (accuracy %, at the threshold) | agrees? |",
              "|---|---|---|"]
@@ -206,4 +207,9 @@ def table(load: Callable[[str], dict | None], configs: list[str]) -> str:
     failed = failures(load, configs)
     lines += ["", "Networks at chance where the paper finds signal: " + (
         "; ".join(f"**{c}** ({auc})" for c, auc in failed) + ": failures" if failed else "none")]
+    versions = {}
+    for c in configs:
+        if load(c) is not None:
+            versions.setdefault(load(c).get("data_version", "unrecorded (before 3.0.0)"), []).append(c)
+    lines += ["", "Evaluated on builder " + "; ".join(f"{v}: {', '.join(cs)}" for v, cs in versions.items())]
     return "\n".join(lines)

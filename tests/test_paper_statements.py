@@ -107,6 +107,7 @@ def test_results_tables_reads_the_study_and_refuses_a_stand_in(tmp_path, capsys)
     out = capsys.readouterr().out
     assert out.count("| yes |") == len(paper_statements.statements(agreeing().get)) and "**no**" not in out
     assert "Networks at chance where the paper finds signal: none" in out
+    assert out.strip().endswith("Evaluated on builder unrecorded (before 3.0.0): " + ", ".join(reproduce.PAPER_CONFIGS))
     # A network at chance on a config with signal is named a failure; the null test is not.
     flat = {**agreeing()["single_p33"], "roc_auc": 0.51}
     (tmp_path / "single_p33" / "metrics.json").write_text(json.dumps(flat))
