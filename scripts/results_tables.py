@@ -17,6 +17,7 @@ import functools
 import json
 import os
 import sys
+from pathlib import Path
 
 import paper_statements
 import reproduce
@@ -153,10 +154,7 @@ def overview(folder: str, configs) -> str:
             continue
         with open(os.path.join(path, "metrics.json")) as f:
             m = json.load(f)
-        run = {}
-        if os.path.exists(os.path.join(path, "run.json")):
-            with open(os.path.join(path, "run.json")) as f:
-                run = json.load(f)
+        run = reproduce.run_record(Path(path))  # {} where there is none
         rows.append((config, run.get("data_version", "unrecorded"), m.get("data_version", "unrecorded"), m))
     if not rows:
         raise ValueError(f"no <config>/metrics.json of the study's configs in {folder}")
