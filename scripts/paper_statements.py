@@ -19,6 +19,20 @@ SIMILAR = 0.10  # "very similar in all three data sets": within 10 points of eac
 FALLS_ABOVE = 0.60  # "falls" is judged where the lower-noise network is above 60% (issue 14's bar)
 SHOWN = 1e9  # the paper's Fig. 4 omits m_high below 1e9 M_sun ("below 50%")
 CHANCE_SE = 3.0  # at chance: ROC AUC within 3 standard errors of 0.5
+UNRECORDED = "unrecorded"  # the data_version of a record made before builder 3.0.0 added the key
+
+
+def data_version(record: dict) -> str:
+    """Returns the builder version a run.json or metrics.json records, UNRECORDED without one."""
+    return record.get("data_version", UNRECORDED)
+
+
+def by_version(found: dict[str, dict]) -> dict[str, list[str]]:
+    """Returns {builder version: configs} of {config: metrics.json}, in the order given."""
+    versions = {}
+    for config, metrics in found.items():
+        versions.setdefault(data_version(metrics), []).append(config)
+    return versions
 
 
 def study_metrics(eval_dir: str, config: str) -> dict | None:
@@ -84,9 +98,7 @@ def statements(load: Callable[[str], dict | None]) -> list[tuple[str, str, str]]
             rows.append((statement, measured, "pending: " + ", ".join(missing) + " not evaluated"))
             return
         measured, ok = judge(*found.values())
-        versions = {}
-        for c, m in found.items():  # metrics made before builder 3.0.0 carry no data_version
-            versions.setdefault(m.get("data_version", "unrecorded"), []).append(c)
+        versions = by_version(found)
         if len(versions) > 1:
             rows.append((statement, measured, "pending: evaluated on different builders, " + "; ".join(
                 f"{v} ({', '.join(cs)})" for v, cs in versions.items())))
@@ -207,9 +219,7 @@ def table(load: Callable[[str], dict | None], configs: list[str]) -> str:
     failed = failures(load, configs)
     lines += ["", "Networks at chance where the paper finds signal: " + (
         "; ".join(f"**{c}** ({auc})" for c, auc in failed) + ": failures" if failed else "none")]
-    versions = {}
-    for c in configs:
-        if load(c) is not None:
-            versions.setdefault(load(c).get("data_version", "unrecorded (before 3.0.0)"), []).append(c)
-    lines += ["", "Evaluated on builder " + "; ".join(f"{v}: {', '.join(cs)}" for v, cs in versions.items())]
+    versions = by_version({c: load(c) for c in configs if load(c) is not None})
+    lines += ["", "Evaluated on builder " + "; ".join(
+        f"{v + ' (before 3.0.0)' if v == UNRECORDED else v}: {', '.join(cs)}" for v, cs in versions.items())]
     return "\n".join(lines)

@@ -155,7 +155,7 @@ def overview(folder: str, configs) -> str:
         with open(os.path.join(path, "metrics.json")) as f:
             m = json.load(f)
         run = reproduce.run_record(Path(path))  # {} where there is none
-        rows.append((config, run.get("data_version", "unrecorded"), m.get("data_version", "unrecorded"), m))
+        rows.append((config, paper_statements.data_version(run), paper_statements.data_version(m), m))
     if not rows:
         raise ValueError(f"no <config>/metrics.json of the study's configs in {folder}")
     bins = " | ".join(_mass(b) for b in rows[0][3]["substructure_bins"])
