@@ -3,6 +3,7 @@
     python scripts/results_tables.py eval/nsub_p01/metrics.json [more metrics.json ...]
     python scripts/results_tables.py --side_by_side eval/nsub_p01/metrics.json eval/nsub_p33/metrics.json
     python scripts/results_tables.py --runs runs/a runs/b     # training curves side by side
+    python scripts/results_tables.py --schedule runs/a runs/b # epochs at each rate, best epochs
     python scripts/results_tables.py --paper WORK/eval        # the paper's statements, judged
     python scripts/results_tables.py --overview training/shipped  # one row per network of the study
 
@@ -169,18 +170,23 @@ def overview(folder: str, configs) -> str:
     return "\n".join(lines)
 
 
+def _history(run: str) -> list[dict]:
+    """The rows of a lens-fit run folder's metrics.csv, one per finished epoch."""
+    import csv
+
+    with open(os.path.join(run, "metrics.csv"), newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def _name(run: str) -> str:
+    return os.path.basename(os.path.normpath(run))
+
+
 def curves(runs: list[str]) -> str:
     """The markdown table of validation accuracy and loss per epoch of several lens-fit runs
     (their metrics.csv), over the epochs that all of them have finished."""
-    import csv
-    import os
-
-    rows = []
-    for run in runs:
-        with open(os.path.join(run, "metrics.csv"), newline="") as f:
-            rows.append(list(csv.DictReader(f)))
-    names = [os.path.basename(os.path.normpath(r)) for r in runs]
-    lines = ["| epoch | " + " | ".join(f"{n} val acc % | {n} val loss" for n in names) + " |",
+    rows = [_history(run) for run in runs]
+    lines = ["| epoch | " + " | ".join(f"{n} val acc % | {n} val loss" for n in map(_name, runs)) + " |",
              "|---" * (1 + 2 * len(runs)) + "|"]
     for epoch in range(min(len(r) for r in rows)):
         cells = [f"{100 * float(r[epoch]['val_accuracy']):.2f} | {float(r[epoch]['val_loss']):.4f}" for r in rows]
@@ -188,10 +194,37 @@ def curves(runs: list[str]) -> str:
     return "\n".join(lines)
 
 
+def schedules(runs: list[str]) -> str:
+    """The markdown table of how each lens-fit run's schedule went, from its metrics.csv: epochs
+    in all and at each learning rate in turn, the best epoch by validation accuracy (the one
+    lens-fit keeps) with its accuracy %, and the best at the first rate."""
+    lines = ["| run | epochs | at each rate | best epoch | its val acc % | best at the first rate |",
+             "|---|---|---|---|---|---|"]
+    for run in runs:
+        rows = _history(run)
+        if not rows:
+            raise ValueError(f"{run}/metrics.csv has no epochs")
+        stages = []  # [rate, epochs] for each run of equal rates
+        for r in rows:
+            rate = float(r["learning_rate"])
+            if stages and abs(rate - stages[-1][0]) <= 1e-6 * rate:  # float32 rates written as float64
+                stages[-1][1] += 1
+            else:
+                stages.append([rate, 1])
+        best = max(rows, key=lambda r: float(r["val_accuracy"]))  # max keeps the first of equals
+        first = max(rows[:stages[0][1]], key=lambda r: float(r["val_accuracy"]))
+        at = ", ".join(f"{n} at {rate:.0e}".replace("e-0", "e-") for rate, n in stages)
+        lines.append(f"| {_name(run)} | {len(rows)} | {at} | {best['epoch']} | "
+                     f"{100 * float(best['val_accuracy']):.2f} | {first['epoch']} |")
+    return "\n".join(lines)
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("metrics", nargs="*", help="metrics.json files written by lens-evaluate")
     parser.add_argument("--runs", nargs="+", default=[], help="lens-fit run folders: their curves side by side")
+    parser.add_argument("--schedule", nargs="+", default=[], metavar="RUN",
+                        help="lens-fit run folders: epochs at each learning rate and the best epochs, one row each")
     parser.add_argument("--side_by_side", action="store_true",
                         help="one table of the metrics files side by side, each named by its folder")
     parser.add_argument("--paper", metavar="EVAL", help="the study's evaluations (EVAL/<config>/metrics.json, "
@@ -213,9 +246,11 @@ def main(argv=None) -> int:
         except (OSError, KeyError, ValueError) as err:
             print(f"results_tables: {err}", file=sys.stderr)
             return 1
-    if args.runs:
+    for runs, table in ((args.runs, curves), (args.schedule, schedules)):
+        if not runs:
+            continue
         try:
-            print(curves(args.runs))
+            print(table(runs))
         except (OSError, KeyError, ValueError) as err:
             print(f"results_tables: {err}", file=sys.stderr)
             return 1

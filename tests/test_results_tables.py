@@ -20,6 +20,23 @@ def test_runs_are_tabled_side_by_side_over_their_common_epochs(tmp_path, capsys)
     assert lines[2:] == ["| 0 | 51.23 | 0.6931 | 25.00 | 0.7000 |"]  # b has one epoch only
 
 
+def test_a_schedule_is_its_epochs_at_each_rate_and_its_best_epochs(tmp_path, capsys):
+    # Three epochs at 1e-3 (the best there is 1), then two at 1e-4 as float32 writes them.
+    rows = ["0,0.5,0.0010000000474974513,1.4,0.55,0.69", "1,0.6,0.0010000000474974513,1.3,0.60,0.68",
+            "2,0.6,0.0010000000474974513,1.3,0.58,0.68", "3,0.6,9.999999747378752e-05,1.2,0.625,0.67",
+            "4,0.6,9.999999747378752e-05,1.2,0.625,0.67"]
+    (tmp_path / "nsub_p33").mkdir()
+    (tmp_path / "nsub_p33" / "metrics.csv").write_text(HEADER + "\n".join(rows) + "\n")
+    (tmp_path / "empty").mkdir()
+    (tmp_path / "empty" / "metrics.csv").write_text(HEADER)
+    assert results_tables.main(["--schedule", str(tmp_path / "nsub_p33")]) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert lines[0] == "| run | epochs | at each rate | best epoch | its val acc % | best at the first rate |"
+    assert lines[2:] == ["| nsub_p33 | 5 | 3 at 1e-3, 2 at 1e-4 | 3 | 62.50 | 1 |"]  # the first of equals
+    assert results_tables.main(["--schedule", str(tmp_path / "empty")]) == 1
+    assert "empty/metrics.csv has no epochs" in capsys.readouterr().err
+
+
 def test_a_missing_run_is_one_line_and_exit_1(tmp_path, capsys):
     assert results_tables.main(["--runs", str(tmp_path / "nowhere")]) == 1
     err = capsys.readouterr().err
