@@ -22,6 +22,7 @@ from pathlib import Path
 
 import paper_statements
 import reproduce
+from training.callbacks import read_metrics
 
 
 def _pct(x) -> str:
@@ -171,11 +172,12 @@ def overview(folder: str, configs) -> str:
 
 
 def _history(run: str) -> list[dict]:
-    """The rows of a lens-fit run folder's metrics.csv, one per finished epoch."""
-    import csv
-
-    with open(os.path.join(run, "metrics.csv"), newline="") as f:
-        return list(csv.DictReader(f))
+    """Returns the rows of a lens-fit run folder's metrics.csv, one per finished epoch (values as
+    float, epoch as int)."""
+    path = os.path.join(run, "metrics.csv")
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"{path}: no such file")
+    return read_metrics(path)
 
 
 def _name(run: str) -> str:
@@ -189,7 +191,7 @@ def curves(runs: list[str]) -> str:
     lines = ["| epoch | " + " | ".join(f"{n} val acc % | {n} val loss" for n in map(_name, runs)) + " |",
              "|---" * (1 + 2 * len(runs)) + "|"]
     for epoch in range(min(len(r) for r in rows)):
-        cells = [f"{100 * float(r[epoch]['val_accuracy']):.2f} | {float(r[epoch]['val_loss']):.4f}" for r in rows]
+        cells = [f"{100 * r[epoch]['val_accuracy']:.2f} | {r[epoch]['val_loss']:.4f}" for r in rows]
         lines.append(f"| {rows[0][epoch]['epoch']} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -206,16 +208,16 @@ def schedules(runs: list[str]) -> str:
             raise ValueError(f"{run}/metrics.csv has no epochs")
         stages = []  # [rate, epochs] for each run of equal rates
         for r in rows:
-            rate = float(r["learning_rate"])
+            rate = r["learning_rate"]
             if stages and abs(rate - stages[-1][0]) <= 1e-6 * rate:  # float32 rates written as float64
                 stages[-1][1] += 1
             else:
                 stages.append([rate, 1])
-        best = max(rows, key=lambda r: float(r["val_accuracy"]))  # max keeps the first of equals
-        first = max(rows[:stages[0][1]], key=lambda r: float(r["val_accuracy"]))
+        best = max(rows, key=lambda r: r["val_accuracy"])  # max keeps the first of equals
+        first = max(rows[:stages[0][1]], key=lambda r: r["val_accuracy"])
         at = ", ".join(f"{n} at {rate:.0e}".replace("e-0", "e-") for rate, n in stages)
         lines.append(f"| {_name(run)} | {len(rows)} | {at} | {best['epoch']} | "
-                     f"{100 * float(best['val_accuracy']):.2f} | {first['epoch']} |")
+                     f"{100 * best['val_accuracy']:.2f} | {first['epoch']} |")
     return "\n".join(lines)
 
 
@@ -233,24 +235,17 @@ def main(argv=None) -> int:
                         "as in training/shipped): one row each, with the builder versions they were trained and "
                         "evaluated on")
     args = parser.parse_args(argv)
-    if args.overview:
-        try:
-            print(overview(args.overview, reproduce.CONFIGS))
-        except (OSError, KeyError, ValueError) as err:
-            print(f"results_tables: {err}", file=sys.stderr)
-            return 1
-    if args.paper:
-        try:
-            print(paper_statements.table(functools.partial(paper_statements.study_metrics, args.paper),
-                                         reproduce.CONFIGS))
-        except (OSError, KeyError, ValueError) as err:
-            print(f"results_tables: {err}", file=sys.stderr)
-            return 1
-    for runs, table in ((args.runs, curves), (args.schedule, schedules)):
-        if not runs:
+    tables_asked = (  # (what was asked, the table it gives), in the order they print
+        (args.overview, lambda: overview(args.overview, reproduce.CONFIGS)),
+        (args.paper, lambda: paper_statements.table(
+            functools.partial(paper_statements.study_metrics, args.paper), reproduce.CONFIGS)),
+        (args.runs, lambda: curves(args.runs)),
+        (args.schedule, lambda: schedules(args.schedule)))
+    for asked, table in tables_asked:
+        if not asked:
             continue
         try:
-            print(table(runs))
+            print(table())
         except (OSError, KeyError, ValueError) as err:
             print(f"results_tables: {err}", file=sys.stderr)
             return 1
