@@ -49,8 +49,11 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     old, new = (json.loads(path.read_text()) for path in (args.old, args.new))
     versions = [m.get("data_version", "-") for m in (old, new)]
-    print(f"network {new.get('model_dir', '?')}: TPR at {float(args.fpr):.0%} FPR, test data {versions[0]} "
-          f"-> {versions[1]}")
+    # Each file names the folder its network was evaluated from; a path can be reused by a retrained
+    # network, so both are printed rather than judged the same or different.
+    nets = [m.get("model_dir", "?") for m in (old, new)]
+    print(f"TPR at {float(args.fpr):.0%} FPR; old: network {nets[0]} on test data {versions[0]}; "
+          f"new: network {nets[1]} on test data {versions[1]}")
     print("| m_high bin (M_sun) | old (n) | old 95% interval | new (n) | moved |")
     print("|---|---|---|---|---|")
     rows = shifts(old, new, args.fpr, args.from_mass)

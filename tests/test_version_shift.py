@@ -9,9 +9,9 @@ import version_shift  # noqa: E402
 from training.metrics import wilson_interval  # noqa: E402
 
 
-def metrics(tprs, version):
+def metrics(tprs, version, model_dir="net"):
     edges = [(1e8, 1e9), (1e9, 5e9), (5e9, 1e10)]
-    return {"data_version": version, "model_dir": "net", "substructure_bins": [
+    return {"data_version": version, "model_dir": model_dir, "substructure_bins": [
         {"m_low": lo, "m_high": hi, "n": 400, "tpr_at_fpr": {"0.1": t}} for (lo, hi), t in zip(edges, tprs)]}
 
 
@@ -29,4 +29,8 @@ def test_only_a_bin_outside_the_old_interval_counts(tmp_path, capsys):
     assert version_shift.main([str(tmp_path / "old.json"), str(tmp_path / "inside.json")]) == 0
     assert version_shift.main([str(tmp_path / "old.json"), str(tmp_path / "outside.json")]) == 1
     out = capsys.readouterr().out
-    assert "2.0.0 -> 3.0.0" in out and "| 5e+09 - 1e+10 | 30.0 (400) |" in out and "moved |" in out
+    assert "old: network net on test data 2.0.0; new: network net on test data 3.0.0" in out
+    assert "| 5e+09 - 1e+10 | 30.0 (400) |" in out and "moved |" in out
+    (tmp_path / "retrained.json").write_text(json.dumps(metrics([0.9, 0.2, 0.3], "3.0.0", "net2")))
+    version_shift.main([str(tmp_path / "old.json"), str(tmp_path / "retrained.json")])
+    assert "new: network net2 on test data 3.0.0" in capsys.readouterr().out
