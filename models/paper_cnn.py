@@ -118,8 +118,9 @@ def split_outputs(outputs, names: list[str]) -> tuple[np.ndarray, dict]:
 
 def blind_images(units: dict, n: int) -> np.ndarray:
     """(n,) bool from `dense_unit_outputs`' units of n images: True where some dense ReLU layer is
-    zero in every unit. Everything after that layer is then fixed, so the network gives every such
-    image the same output, whatever it holds: it has seen nothing in it. All False without units."""
+    zero in every unit. Everything after that layer is then fixed, so the network gives every image
+    where that layer is off the same output, whatever it holds: it has seen nothing in it. All
+    False without units."""
     blind = np.zeros(n, bool)
     for u in units.values():
         blind |= ~(u.reshape(n, -1) > 0).any(axis=1)

@@ -70,8 +70,8 @@ def tables(metrics: dict) -> str:
     blind = metrics.get("blind")  # absent from evaluations before it was counted
     if blind:
         lines.append(f"Blind to {blind['n']} {split} images ({blind['macro_only']} macro-only, "
-                     f"{blind['substructure']} with substructure): a whole dense layer off, one "
-                     "constant p for all of them.")
+                     f"{blind['substructure']} with substructure): a whole dense layer off, so "
+                     "p is fixed by the layers after it.")
     keys = _fprs(metrics)
     lines += ["", f"| m_high bin (M_sun) | n | accuracy % | 95% interval | {_rates_head(keys)} | "
               "AUC against macro-only |", "|---|---|---|---|---|---|"]

@@ -71,7 +71,7 @@ def test_the_limit_is_tabled_beside_the_network_per_mass_and_per_evidence_bin():
     assert "| 1e+09 - 5e+09 | 4 | 50.0 | 15.0 - 85.0 | 0.0 / 50.0 / 75.0 / 100.0 | - |" in lines
     metrics["blind"] = {"n": 3, "macro_only": 1, "substructure": 2}
     assert ("Blind to 3 test images (1 macro-only, 2 with substructure): a whole dense layer off, "
-            "one constant p for all of them.") in results_tables.tables(metrics).splitlines()
+            "so p is fixed by the layers after it.") in results_tables.tables(metrics).splitlines()
     assert results_tables.tables(metrics).startswith("Test split: 8 images. Overall accuracy 62.5%")
     metrics["split"] = "validation"  # each line names the split evaluated
     assert results_tables.tables(metrics).startswith("Validation split: 8 images.")

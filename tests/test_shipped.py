@@ -63,19 +63,20 @@ def test_lens_predict_without_model_dir_uses_the_shipped_network(shipped, tmp_pa
 
 
 def test_lens_predict_names_the_images_a_shipped_network_is_blind_to(tmp_path, capsys):
-    # single_p33's network has 3 live units in dense1 (docs/experiments/noise_levels.md, "single at
-    # three noise levels"); of builder 3.0.0's test images 20 - 39, those at 22, 27, 31, 35 and 38
-    # turn all three off, and the network gives each the softmax of its biases.
-    images = np.stack([lens_tfds.generate_example("single_p33", "test", i)["image"] for i in range(20, 40)])
+    # nsub_p33's network (trained on builder 3.0.0) turns a whole dense layer off for 2.9% of its
+    # test images; of test images 49 - 68, those at 49 and 67 are two, each with another layer off,
+    # so each gets that layer's constant. A newly shipped nsub_p33 must update them.
+    images = np.stack([lens_tfds.generate_example("nsub_p33", "test", i)["image"] for i in range(49, 69)])
     np.save(tmp_path / "stack.npy", images)
-    assert predict.main(["--network", "single_p33", "--no_calibration", str(tmp_path / "stack.npy")]) == 0
+    assert predict.main(["--network", "nsub_p33", "--no_calibration", str(tmp_path / "stack.npy")]) == 0
     out, err = capsys.readouterr()
     p = np.array([float(line.split("\t")[2]) for line in out.splitlines()])
     blind = [line for line in err.splitlines() if "blind" in line]
-    blind_at = [2, 7, 11, 15, 18]
-    assert len(blind) == 1 and "image 2, 7, 11, 15, 18 of 20" in blind[0] and "0.663471" in blind[0]
-    np.testing.assert_allclose(p[blind_at], 0.663471, atol=1e-6)
-    assert np.all(np.abs(np.delete(p, blind_at) - 0.663471) > 1e-4)  # a live unit moves p, if only a little
+    blind_at, constants = [0, 18], [0.421822, 0.455931]
+    assert len(blind) == 1 and "image 0, 18 of 20" in blind[0] and "(0.421822, 0.455931)" in blind[0]
+    np.testing.assert_allclose(p[blind_at], constants, atol=1e-6)
+    for c in constants:  # a live unit moves p, if only a little
+        assert np.all(np.abs(np.delete(p, blind_at) - c) > 1e-4)
 
 
 def test_lens_evaluate_without_model_dir_uses_the_shipped_network(shipped, tiny_data_dir, tmp_path, capsys):

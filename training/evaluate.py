@@ -17,7 +17,7 @@ metrics.json: "config", "split", "data_version" (the builder version of the eval
 accuracy, ci}], "substructure_outside_bins", "delta_chi2_bins" [{low, high, ...}] (the last
 "high" is the string "inf"), "calibration" (see calibration.calibration_report, plus
 "fitted_on"), "blind" {n, macro_only, substructure} (images to which the network is blind:
-a whole dense layer off, one constant p; `models.paper_cnn.blind_images`), "plots"; with
+a whole dense layer off, so p is a constant; `models.paper_cnn.blind_images`), "plots"; with
 --limit N (or --limit_from) also "limit" {n, bins [{m_low, m_high, n, frac_ge_25, frac_ge_100}],
 examples [{index, m_high, delta_chi2, delta_chi2_marginal, p_substructure}],
 network_by_delta_chi2_marginal [{low, high, n, tpr_at_fpr}]} (`limit_curve`, `network_on_limit`).
@@ -251,7 +251,7 @@ def evaluate_run(model_dir, config: str | None, data_dir, split: str, out=None,
                "(raw softmax; temperature scaling does not move a 0.5 threshold)"}
     metrics.update(summarize(data["probs"][:, 1], data["label"], data["m_high"],
                              data["delta_chi2"], threshold))
-    # Images whose whole dense layer is off get one constant p: ties that a fixed FPR cannot split.
+    # Images whose whole dense layer is off get a constant p: ties that a fixed FPR cannot split.
     metrics["blind"] = {"n": int(data["blind"].sum()),
                         "macro_only": int((data["blind"] & (data["label"] == 0)).sum()),
                         "substructure": int((data["blind"] & (data["label"] == 1)).sum())}
@@ -405,7 +405,7 @@ def main(argv=None) -> int:
           file=sys.stderr)
     if metrics["blind"]["n"]:
         print(f"lens-evaluate: the network is blind to {metrics['blind']['n']} of {metrics['n']} images "
-              "(a whole dense layer off: one constant p for all of them)", file=sys.stderr)
+              "(a whole dense layer off: p is fixed by the layers after it)", file=sys.stderr)
     return 0
 
 

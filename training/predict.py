@@ -237,9 +237,11 @@ def blind_warning(blind: np.ndarray, p: np.ndarray) -> str | None:
     where = _flagged(blind)
     if where is None:
         return None
+    # Each layer that can be off fixes its own constant, so a stack may hold several.
+    constants = ", ".join(f"{c:.6f}" for c in np.unique(np.round(p[blind], 6)))
     return (f"warning: the network is blind to {where}: one of its dense layers is off in every "
-            f"unit, so p_substructure {p[blind][0]:.6f} is the constant it gives any such image, "
-            "whatever the image holds; it is no evidence either way (docs/REAL_DATA.md)")
+            f"unit, so p_substructure is fixed by the layers after it ({constants}), whatever the "
+            "image holds; it is no evidence either way (docs/REAL_DATA.md)")
 
 
 def _parser() -> argparse.ArgumentParser:
