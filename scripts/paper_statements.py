@@ -219,8 +219,7 @@ def table(load: Callable[[str], dict | None], configs: list[str]) -> str:
     failed = failures(load, configs)
     lines += ["", "Networks at chance where the paper finds signal: " + (
         "; ".join(f"**{c}** ({auc})" for c, auc in failed) + ": failures" if failed else "none")]
-    loaded = {c: load(c) for c in configs}
-    versions = by_version({c: m for c, m in loaded.items() if m is not None})
+    versions = by_version({c: m for c in configs if (m := load(c)) is not None})
     lines += ["", "Evaluated on builder " + "; ".join(
         f"{v + ' (before 3.0.0)' if v == UNRECORDED else v}: {', '.join(cs)}" for v, cs in versions.items())]
     return "\n".join(lines)
